@@ -1,0 +1,25 @@
+# `make train` and `make test` do all the set-up on a fresh machine.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: train test install clean
+
+train: $(STAMP)
+	$(BIN)/python cleanrl_style/ddqn.py cartpole
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+install: $(STAMP)
+
+# torch is installed first and pinned: left to the resolver it pulls a multi-GB CUDA build.
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install torch==2.13.0
+	$(BIN)/python -m pip install -e ".[dev]"
+	touch $(STAMP)
+
+clean:
+	rm -rf $(VENV)

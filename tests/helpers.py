@@ -1,0 +1,78 @@
+"""Test helpers: a hand-countable environment, TensorBoard event reading, script subprocesses."""
+
+from __future__ import annotations
+
+import glob
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COUNTING_ENV_ID = "CountingEnv-v0"
+
+
+class CountingEnv(gym.Env):
+    """Episodes of a fixed length L = 2 + (the seed of its first reset), so envs 0 and 1 of a
+    vector env seeded with 1 last 3 and 4 steps. The observation is [L, episode index, t] and
+    the reward of step t is t, so an episode's return is L(L+1)/2, and every stored transition
+    can be checked for crossing an episode boundary and for its termination flag."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(0.0, 1e6, shape=(3,), dtype=np.float32)
+        self.action_space = gym.spaces.Discrete(2)
+        self.length = 3
+        self.episode = -1
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.length = 2 + seed
+        self.episode += 1
+        self.t = 0
+        return np.array([self.length, self.episode, self.t], dtype=np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        obs = np.array([self.length, self.episode, self.t], dtype=np.float32)
+        return obs, float(self.t), self.t >= self.length, False, {}
+
+
+def register_counting_env() -> None:
+    if COUNTING_ENV_ID not in gym.registry:
+        gym.register(COUNTING_ENV_ID, entry_point=CountingEnv)
+
+
+def event_file(run_dir: str) -> str:
+    files = glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))
+    assert len(files) == 1, f"expected one event file in {run_dir}, found {files}"
+    return files[0]
+
+
+def read_events(run_dir: str) -> EventAccumulator:
+    """Every scalar and text event of a run, through tensorboard's own reader."""
+    accumulator = EventAccumulator(event_file(run_dir), size_guidance={"scalars": 0, "tensors": 0})
+    accumulator.Reload()
+    return accumulator
+
+
+def scalar_tags(run_dir: str) -> set[str]:
+    return set(read_events(run_dir).Tags()["scalars"])
+
+
+def text_tags(run_dir: str) -> set[str]:
+    # add_text is stored as a tensor summary with the text plugin
+    return {tag.split("/")[0] for tag in read_events(run_dir).Tags()["tensors"]}
+
+
+def run_script(name: str, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv],
+        capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+    )

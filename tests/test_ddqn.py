@@ -1,0 +1,294 @@
+"""Tests of cleanrl_style/ddqn.py: the maths on hand-built inputs, the loop on a hand-countable
+environment, the CLI, the TensorBoard file, interruption and one learning run."""
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import COUNTING_ENV_ID, ROOT, event_file, read_events, run_script, scalar_tags, text_tags
+
+TAGS = {
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/epsilon",
+    "charts/SPS",
+    "losses/td_loss",
+    "losses/q_values",
+    "charts/episodic_return_by_episode",
+}
+
+
+def short_args(ddqn, tmp_path, *flags):
+    """A CartPole run of 1200 steps with 300 gradient steps: enough for every tag."""
+    return ddqn.cli(["cartpole", "--runs-dir", str(tmp_path), "--total-timesteps", "1200", *flags])
+
+
+# --- replay buffer ----------------------------------------------------------------------------
+
+
+def test_replay_buffer_wraps_around_oldest_first(ddqn):
+    rb = ddqn.ReplayBuffer(capacity=5, obs_dim=1, seed=0)
+    for start in (0, 3):  # 3 transitions, then 4 more: 7 in a buffer of 5
+        values = np.arange(start, start + (3 if start == 0 else 4), dtype=np.float32)
+        rb.add(values[:, None], values.astype(np.int64), values, values[:, None] + 0.5, np.zeros_like(values))
+    # slots 0 and 1 were overwritten by transitions 5 and 6; 2, 3, 4 hold the surviving 2, 3, 4
+    assert rb.size == 5 and rb.pos == 2
+    np.testing.assert_array_equal(rb.obs[:, 0], [5, 6, 2, 3, 4])
+    np.testing.assert_array_equal(rb.actions, [5, 6, 2, 3, 4])
+    np.testing.assert_array_equal(rb.next_obs[:, 0], [5.5, 6.5, 2.5, 3.5, 4.5])
+
+
+def test_replay_buffer_samples_only_stored_rows_whole(ddqn):
+    rb = ddqn.ReplayBuffer(capacity=100, obs_dim=2, seed=0)
+    values = np.arange(10, dtype=np.float32)
+    rb.add(np.stack([values, -values], 1), values.astype(np.int64), values * 10, np.stack([values + 1, values], 1),
+           (values == 9).astype(np.float32))
+    obs, actions, rewards, next_obs, terminations = rb.sample(1000)
+    assert obs.shape == (1000, 2) and obs.dtype == torch.float32 and actions.dtype == torch.int64
+    rows = obs[:, 0]
+    assert set(rows.tolist()) == set(range(10))  # never an empty slot, every stored row reachable
+    np.testing.assert_array_equal(actions.numpy(), rows.numpy())
+    np.testing.assert_array_equal(rewards.numpy(), rows.numpy() * 10)
+    np.testing.assert_array_equal(next_obs[:, 0].numpy(), rows.numpy() + 1)
+    np.testing.assert_array_equal(terminations.numpy(), (rows.numpy() == 9).astype(np.float32))
+
+
+# --- schedules and targets --------------------------------------------------------------------
+
+
+def test_epsilon_decays_per_episode_down_to_its_floor(ddqn):
+    assert ddqn.epsilon_at(0, 1.0, 0.0, 0.98) == 1.0
+    assert ddqn.epsilon_at(2, 1.0, 0.0, 0.98) == pytest.approx(0.9604)
+    assert ddqn.epsilon_at(10, 0.5, 0.1, 0.5) == 0.1
+    assert ddqn.epsilon_at(1, 0.5, 0.1, 0.5) == 0.25
+    assert ddqn.epsilon_at(1000, 1.0, 0.05, 1.0) == 1.0
+
+
+def test_targets_on_a_hand_built_batch(ddqn):
+    # transition 0: ordinary; 1: terminal (no bootstrap); 2: truncated by the time limit (bootstraps)
+    rewards = torch.tensor([1.0, 2.0, 3.0])
+    terminations = torch.tensor([0.0, 1.0, 0.0])
+    next_q_target = torch.tensor([[10.0, 20.0], [5.0, 7.0], [4.0, 1.0]])
+    next_q_online = torch.tensor([[3.0, 0.0], [0.0, 1.0], [0.0, 9.0]])  # picks a'=0, 1, 1
+    double = ddqn.td_target(rewards, terminations, next_q_target, 0.5, next_q_online)
+    torch.testing.assert_close(double, torch.tensor([1.0 + 0.5 * 10.0, 2.0, 3.0 + 0.5 * 1.0]))
+    vanilla = ddqn.td_target(rewards, terminations, next_q_target, 0.5)
+    torch.testing.assert_close(vanilla, torch.tensor([1.0 + 0.5 * 20.0, 2.0, 3.0 + 0.5 * 4.0]))
+
+
+def test_steps_crossed_counts_every_multiple_in_a_jump(ddqn):
+    assert ddqn.steps_crossed(0, 4, 4) == 1
+    assert ddqn.steps_crossed(3, 4, 4) == 1
+    assert ddqn.steps_crossed(4, 7, 4) == 0
+    assert ddqn.steps_crossed(0, 16, 4) == 4  # 16 envs stepping at once with f=4: four gradient steps
+    assert ddqn.steps_crossed(5, 5, 4) == 0  # a step of autoresets only
+
+
+# --- the loop on a hand-countable environment -----------------------------------------------
+
+
+def counting_args(ddqn, tmp_path, **fields):
+    base = dict(env_id=COUNTING_ENV_ID, num_envs=2, seed=1, runs_dir=str(tmp_path), total_episodes=6,
+                max_episode_steps=100, buffer_size=1000, batch_size=1, learning_starts=10**6)
+    return dataclasses.replace(ddqn.Args(), **{**base, **fields})
+
+
+def stored_transitions(rb):
+    return rb.obs[: rb.size], rb.next_obs[: rb.size], rb.rewards[: rb.size], rb.terminations[: rb.size]
+
+
+@pytest.mark.parametrize("vector_mode", ["sync", "async"])
+def test_autoreset_boundaries_match_a_hand_count(ddqn, tmp_path, vector_mode):
+    # env 0 (L=3) ends at vector steps 3, 7, 11; env 1 (L=4) at 4, 9, 14; each end is followed by
+    # one autoreset step that is no transition. Six episodes end at step 14, after 11 + 12 transitions.
+    summary = ddqn.main(counting_args(ddqn, tmp_path, vector_mode=vector_mode))
+    assert summary["episode_returns"] == [6.0, 10.0, 6.0, 10.0, 6.0, 10.0]
+    assert summary["global_step"] == 23
+    obs, next_obs, rewards, terminations = stored_transitions(summary["replay_buffer"])
+    assert len(obs) == 23
+    np.testing.assert_array_equal(next_obs[:, :2], obs[:, :2])  # same env, same episode
+    np.testing.assert_array_equal(next_obs[:, 2], obs[:, 2] + 1)  # one step on: never a reset
+    np.testing.assert_array_equal(rewards, next_obs[:, 2])
+    np.testing.assert_array_equal(terminations, next_obs[:, 2] == next_obs[:, 0])
+
+
+def test_truncation_is_stored_as_not_terminal(ddqn, tmp_path):
+    # a time limit of 3 cuts env 1's 4-step episodes: truncated, so its flag stays 0
+    summary = ddqn.main(counting_args(ddqn, tmp_path, max_episode_steps=3, total_episodes=4))
+    assert summary["episode_returns"] == [6.0, 6.0, 6.0, 6.0]
+    obs, next_obs, _, terminations = stored_transitions(summary["replay_buffer"])
+    ends = next_obs[:, 2] == 3
+    np.testing.assert_array_equal(terminations[ends], next_obs[ends, 0] == 3)
+    assert terminations[ends].sum() == 2 and (~terminations[ends].astype(bool)).sum() == 2
+
+
+def test_total_timesteps_stops_before_total_episodes(ddqn, tmp_path):
+    summary = ddqn.main(counting_args(ddqn, tmp_path, num_envs=1, total_timesteps=5, total_episodes=100))
+    assert summary["global_step"] == 5 and summary["episodes"] == 1  # one 3-step episode, then 2 steps
+
+
+# --- presets and command line -----------------------------------------------------------------
+
+CARTPOLE = dict(env_id="CartPole-v1", learning_rate=1e-3, batch_size=16, buffer_size=1000, target_network_frequency=10,
+                train_frequency=4, start_e=1.0, end_e=0.0, epsilon_decay=0.98, total_episodes=500,
+                max_episode_steps=500, gamma=0.99, hidden_size=64, num_envs=1, double_q=True)
+LUNARLANDER = dict(env_id="LunarLander-v3", learning_rate=1e-4, batch_size=64, buffer_size=2000,
+                   target_network_frequency=40, train_frequency=4, start_e=1.0, end_e=0.0, epsilon_decay=0.99,
+                   learning_starts=10_000, total_episodes=1000, max_episode_steps=2000, gamma=0.99, hidden_size=64,
+                   num_envs=1, double_q=True)
+REPORT_PRESETS = {
+    "cartpole": CARTPOLE,
+    "cartpole-buffer-3000": {**CARTPOLE, "buffer_size": 3000},
+    "cartpole-buffer-500": {**CARTPOLE, "buffer_size": 500},
+    "cartpole-train-freq-10": {**CARTPOLE, "train_frequency": 10},
+    "lunarlander": LUNARLANDER,
+    "lunarlander-buffer-5000": {**LUNARLANDER, "buffer_size": 5000},
+    "lunarlander-buffer-1000": {**LUNARLANDER, "buffer_size": 1000},
+    "lunarlander-train-freq-12": {**LUNARLANDER, "train_frequency": 12},
+}
+
+
+@pytest.mark.parametrize("preset", sorted(REPORT_PRESETS))
+def test_report_presets_parse_to_the_reports_values(ddqn, preset):
+    args = ddqn.cli([preset])
+    assert {name: getattr(args, name) for name in REPORT_PRESETS[preset]} == REPORT_PRESETS[preset]
+
+
+def test_every_preset_is_known_and_valid(ddqn):
+    assert set(ddqn.PRESETS) == set(REPORT_PRESETS) | {"cartpole-fast", "lunarlander-fast"}
+    for name, (description, args) in ddqn.PRESETS.items():
+        ddqn.check_args(args)
+        assert description and args.exp_name == f"ddqn-{name}"
+
+
+def test_no_preset_means_cartpole_and_flags_override(ddqn):
+    assert ddqn.cli([]) == ddqn.cli(["cartpole"])
+    args = ddqn.cli(["lunarlander-buffer-5000", "--buffer-size", "4096", "--no-double-q", "--seed", "7"])
+    assert (args.buffer_size, args.double_q, args.seed, args.env_id) == (4096, False, 7, "LunarLander-v3")
+
+
+def test_help_lists_every_preset_with_its_description(ddqn, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        ddqn.cli(["--help"])
+    assert exit_info.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    for name, (description, _) in ddqn.PRESETS.items():
+        assert name in out and " ".join(description.split())[:40] in out
+
+
+BAD_INPUTS = [
+    (["no-such-preset"], "unknown preset 'no-such-preset'"),
+    (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+    (["--env-id", "Pendulum-v1"], "discrete action space"),
+    (["--buffer-size", "0"], "--buffer-size must be at least 1"),
+    (["--batch-size", "-1"], "--batch-size must be at least 1"),
+    (["--target-network-frequency", "0"], "--target-network-frequency must be at least 1"),
+    (["--train-frequency", "0"], "--train-frequency must be at least 1"),
+    (["--hidden-size", "0"], "--hidden-size must be at least 1"),
+    (["--batch-size", "2000"], "--batch-size (2000) cannot exceed --buffer-size (1000)"),
+    (["--start-e", "1.5"], "--start-e must lie in [0, 1]"),
+    (["--end-e", "-0.1"], "--end-e must lie in [0, 1]"),
+    (["--epsilon-decay", "0"], "--epsilon-decay must lie in (0, 1]"),
+    (["--epsilon-decay", "1.01"], "--epsilon-decay must lie in (0, 1]"),
+    (["--num-envs", "0"], "--num-envs must be at least 1"),
+    (["--learning-rate", "0"], "--learning-rate must be positive"),
+    (["--gamma", "1.5"], "--gamma must lie in [0, 1]"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_INPUTS, ids=[" ".join(argv) for argv, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_and_exit_2(ddqn, capsys, argv, message):
+    with pytest.raises(SystemExit) as exit_info:
+        ddqn.cli(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("ddqn.py: error: ") and message in err
+
+
+def test_bad_input_from_the_shell_gives_no_traceback(tmp_path):
+    result = run_script("ddqn", "cartpole", "--env-id", "NoSuchEnv-v0", "--runs-dir", str(tmp_path))
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        "ddqn.py: error: unknown environment id 'NoSuchEnv-v0' (not in gymnasium's registry)"]
+    assert not os.listdir(tmp_path)  # nothing started
+
+
+# --- TensorBoard, seeding, model, video, interruption -----------------------------------------
+
+
+@pytest.mark.parametrize("vector_mode", ["sync", "async"])
+def test_short_run_writes_every_tag(ddqn, tmp_path, vector_mode):
+    summary = ddqn.main(short_args(ddqn, tmp_path, "--num-envs", "2", "--vector-mode", vector_mode))
+    assert summary["global_step"] >= 1200 and summary["gradient_steps"] >= 250
+    assert os.path.dirname(summary["run_dir"]) == str(tmp_path)
+    assert os.path.basename(summary["run_dir"]).startswith("CartPole-v1__ddqn-cartpole__1__")
+    assert TAGS <= scalar_tags(summary["run_dir"])
+    assert "hyperparameters" in text_tags(summary["run_dir"])
+    events = read_events(summary["run_dir"])
+    by_episode = [event.step for event in events.Scalars("charts/episodic_return_by_episode")]
+    assert by_episode == list(range(1, summary["episodes"] + 1))
+    returns = [event.value for event in events.Scalars("charts/episodic_return")]
+    assert returns == pytest.approx(summary["episode_returns"])
+
+
+def test_hyperparameter_table_has_a_row_per_field(ddqn, tmp_path):
+    summary = ddqn.main(short_args(ddqn, tmp_path, "--total-timesteps", "50"))
+    events = read_events(summary["run_dir"])
+    text = events.Tensors("hyperparameters/text_summary")[0].tensor_proto.string_val[0].decode()
+    for field in dataclasses.fields(ddqn.Args):
+        assert f"|{field.name}|" in text
+
+
+def test_same_seed_same_returns(ddqn, tmp_path):
+    first = ddqn.main(short_args(ddqn, tmp_path, "--seed", "3"))
+    second = ddqn.main(short_args(ddqn, tmp_path, "--seed", "3"))
+    other = ddqn.main(short_args(ddqn, tmp_path, "--seed", "4"))
+    assert first["episode_returns"] == second["episode_returns"]
+    for a, b in zip(first["q_network"].parameters(), second["q_network"].parameters()):
+        assert torch.equal(a, b)
+    assert first["episode_returns"] != other["episode_returns"]
+
+
+def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
+    summary = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--eval-episodes", "3"))
+    loaded = ddqn.QNetwork(4, 2, 64)
+    loaded.load_state_dict(torch.load(summary["model_path"]))
+    x = torch.randn(5, 4)
+    torch.testing.assert_close(loaded(x), summary["q_network"](x))
+    assert len(summary["eval_returns"]) == 3
+    assert len(read_events(summary["run_dir"]).Scalars("eval/episodic_return")) == 3
+
+
+def test_capture_video_writes_the_first_envs_episodes(ddqn, tmp_path):
+    summary = ddqn.main(ddqn.cli(["--runs-dir", str(tmp_path), "--total-episodes", "2", "--capture-video"]))
+    videos = os.listdir(os.path.join(summary["run_dir"], "videos"))
+    assert {"rl-video-episode-0.mp4", "rl-video-episode-1.mp4"} <= set(videos)
+
+
+def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
+    process = subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, "cleanrl_style", "ddqn.py"), "cartpole", "--runs-dir", str(tmp_path),
+         "--save-model", "--total-episodes", "100000"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    deadline = time.time() + 60
+    while time.time() < deadline and not os.listdir(tmp_path):
+        time.sleep(0.2)
+    time.sleep(4)  # let it train through a few episodes
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    assert "Traceback" not in err and "interrupted at step" in err
+    (run_name,) = os.listdir(tmp_path)
+    run_dir = os.path.join(tmp_path, run_name)
+    assert os.path.getsize(event_file(run_dir)) > 0
+    assert {"charts/episodic_return", "charts/SPS"} <= scalar_tags(run_dir)
+    assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole.cleanrl_model"))
+    assert f"run folder: {run_dir}" in out
