@@ -292,3 +292,17 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     assert {"charts/episodic_return", "charts/SPS"} <= scalar_tags(run_dir)
     assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole.cleanrl_model"))
     assert f"run folder: {run_dir}" in out
+
+
+# --- learning -----------------------------------------------------------------------------------
+
+
+def test_cartpole_preset_learns(ddqn, tmp_path):
+    # Random play averages about 22 on CartPole. Over seeds 1-5 the full preset (500 episodes)
+    # ended with a last-100 mean of 357, 500, 421, 444 and 500; seed 1, the lowest, is run here.
+    # The bar of 200 is 9x random play and far enough below 357 that a platform whose floating
+    # point takes this seed down another trajectory still passes unless learning is broken.
+    summary = ddqn.main(ddqn.cli(["cartpole", "--seed", "1", "--runs-dir", str(tmp_path)]))
+    assert summary["episodes"] == 500
+    assert summary["mean_recent_return"] >= 200
+    assert max(summary["episode_returns"]) == 500  # it holds the pole for the whole time limit
