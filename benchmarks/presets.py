@@ -42,23 +42,24 @@ def mean_std(values: list[float]) -> str:
 
 def main(config: Config) -> str:
     script = load_script(config.script)
-    rows = ["| preset | seeds | final return (last 100) | wall s | SPS | s to reach {:g} |".format(config.threshold),
-            "|-|-|-|-|-|-|"]
+    rows = ["| preset | seeds | steps | final return (last 100) | wall s | SPS | s to reach {:g} |".format(config.threshold),
+            "|-|-|-|-|-|-|-|"]
     for preset in config.presets:
-        finals, seconds, sps, reach = [], [], [], []
+        finals, seconds, sps, reach, steps = [], [], [], [], []
         for seed in config.seeds:
             args = script.cli([preset, "--seed", str(seed), "--runs-dir", config.runs_dir, *config.overrides])
             summary = script.main(args)
             finals.append(summary["mean_recent_return"])
             seconds.append(summary["seconds"])
             sps.append(summary["sps"])
+            steps.append(summary["global_step"])
             reached = seconds_to_reach(summary["episode_returns"], summary["episode_seconds"], config.threshold)
             reach.append(reached)
             print(f"{preset} seed {seed}: final {finals[-1]:.1f}, {seconds[-1]:.0f} s, SPS {sps[-1]}, reached {reached}",
                   flush=True)
         hit = [r for r in reach if r is not None]
         reach_text = f"{np.mean(hit):.0f} ({len(hit)}/{len(reach)} seeds)" if hit else f"never (0/{len(reach)})"
-        rows.append(f"| {preset} | {len(config.seeds)} | {mean_std(finals)} | {np.mean(seconds):.0f} | "
+        rows.append(f"| {preset} | {len(config.seeds)} | {np.mean(steps):.0f} | {mean_std(finals)} | {np.mean(seconds):.0f} | "
                     f"{np.mean(sps):.0f} | {reach_text} |")
     table = "\n".join(rows)
     print(table)

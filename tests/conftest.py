@@ -15,3 +15,14 @@ from helpers import register_counting_env  # noqa: E402
 def ddqn():
     register_counting_env()
     return load_script("ddqn")
+
+
+@pytest.fixture(scope="session")
+def ppo():
+    register_counting_env()
+    return load_script("ppo")
+
+
+@pytest.fixture(scope="session")
+def ppo_continuous():
+    return load_script("ppo_continuous")

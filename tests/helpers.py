@@ -76,3 +76,35 @@ def run_script(name: str, *argv: str, timeout: float = 120) -> subprocess.Comple
         [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv],
         capture_output=True, text=True, timeout=timeout, cwd=ROOT,
     )
+
+
+def assert_cli_error(script, argv: list[str], message: str, capsys) -> None:
+    """`script.cli(argv)` exits with status 2 and exactly one line on stderr that holds `message`."""
+    import pytest
+
+    with pytest.raises(SystemExit) as exit_info:
+        script.cli(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    prog = os.path.basename(script.__file__)
+    assert err.count("\n") == 1 and err.startswith(f"{prog}: error: ") and message in err, err
+
+
+def interrupt_run(name: str, argv: list[str], runs_dir, after_seconds: float = 4.0):
+    """Start a script, let it train `after_seconds` past creating its run folder, send SIGINT;
+    return (exit status, stdout, stderr, run folder)."""
+    import signal
+    import time
+
+    process = subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    deadline = time.time() + 60
+    while time.time() < deadline and not os.listdir(runs_dir):
+        time.sleep(0.2)
+    time.sleep(after_seconds)
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=60)
+    (run_name,) = os.listdir(runs_dir)
+    return process.returncode, out, err, os.path.join(runs_dir, str(run_name))

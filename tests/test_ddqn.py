@@ -3,16 +3,13 @@ environment, the CLI, the TensorBoard file, interruption and one learning run.""
 
 import dataclasses
 import os
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
 import torch
 
-from helpers import COUNTING_ENV_ID, ROOT, event_file, read_events, run_script, scalar_tags, text_tags
+from helpers import (COUNTING_ENV_ID, assert_cli_error, event_file, interrupt_run, read_events, run_script,
+                     scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -205,11 +202,7 @@ BAD_INPUTS = [
 
 @pytest.mark.parametrize("argv, message", BAD_INPUTS, ids=[" ".join(argv) for argv, _ in BAD_INPUTS])
 def test_bad_input_is_one_line_and_exit_2(ddqn, capsys, argv, message):
-    with pytest.raises(SystemExit) as exit_info:
-        ddqn.cli(argv)
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("ddqn.py: error: ") and message in err
+    assert_cli_error(ddqn, argv, message, capsys)
 
 
 def test_bad_input_from_the_shell_gives_no_traceback(tmp_path):
@@ -273,21 +266,10 @@ def test_capture_video_writes_the_first_envs_episodes(ddqn, tmp_path):
 
 
 def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
-    process = subprocess.Popen(
-        [sys.executable, os.path.join(ROOT, "cleanrl_style", "ddqn.py"), "cartpole", "--runs-dir", str(tmp_path),
-         "--save-model", "--total-episodes", "100000"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    deadline = time.time() + 60
-    while time.time() < deadline and not os.listdir(tmp_path):
-        time.sleep(0.2)
-    time.sleep(4)  # let it train through a few episodes
-    process.send_signal(signal.SIGINT)
-    out, err = process.communicate(timeout=60)
-    assert process.returncode == 130, err
+    returncode, out, err, run_dir = interrupt_run("ddqn", ["cartpole", "--save-model", "--total-episodes", "100000"],
+                                                  tmp_path)
+    assert returncode == 130, err
     assert "Traceback" not in err and "interrupted at step" in err
-    (run_name,) = os.listdir(tmp_path)
-    run_dir = os.path.join(tmp_path, run_name)
     assert os.path.getsize(event_file(run_dir)) > 0
     assert {"charts/episodic_return", "charts/SPS"} <= scalar_tags(run_dir)
     assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole.cleanrl_model"))

@@ -1,0 +1,643 @@
+"""PPO with a categorical policy on Gymnasium vector environments, as in the report's PPO sections.
+
+The report's update, which is that of a well-known minimal PyTorch PPO: separate actor and
+critic MLPs (two hidden layers of 64, tanh); after every `update_timesteps` steps, Monte-Carlo
+rewards-to-go reset at every episode end and normalised to zero mean and unit std;
+advantages = returns - V(s) with V as it was when acting; then K epochs of one gradient step
+each on the whole batch, loss = -min(r A, clip(r) A) + 0.5 MSE(V, R) - 0.01 entropy, one Adam
+with an actor and a critic learning rate. GAE, advantage normalisation, bootstrapping at cuts,
+gradient clipping, learning-rate annealing, a KL stop and observation normalisation are flags
+beyond the report; the report presets leave them off.
+
+    python cleanrl_style/ppo.py lunarlander
+    python cleanrl_style/ppo.py lunarlander-fast --seed 2
+    python cleanrl_style/ppo.py --help
+
+Logs go to runs/{env_id}__{exp_name}__{seed}__{unix_time}/ for TensorBoard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import random
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    """PPO for discrete actions (see the module docstring); every field can be set by flag."""
+
+    exp_name: str = "ppo"
+    """the name of this experiment, part of the run folder's name"""
+    seed: int = 1
+    """seed of python, numpy, torch and the environments"""
+    torch_deterministic: bool = True
+    """set `torch.backends.cudnn.deterministic`"""
+    cuda: bool = False
+    """train on CUDA when it is present (small networks train faster on the CPU)"""
+    torch_threads: int = 1
+    """torch's intra-op threads; one is fastest for these small networks on a 2-core machine"""
+    runs_dir: str = "runs"
+    """the folder that holds the run folders"""
+    capture_video: bool = False
+    """record videos of the first environment's episodes into the run folder"""
+    save_model: bool = False
+    """save the agent (and the observation statistics) into the run folder at the end, also when interrupted"""
+    eval_episodes: int = 0
+    """after training, run this many greedy episodes and log their mean and std"""
+
+    env_id: str = "LunarLander-v3"
+    """the Gymnasium environment id (discrete actions)"""
+    total_timesteps: int = 1_000_000
+    """environment steps to train for"""
+    num_envs: int = 1
+    """parallel environments (the report used 1)"""
+    vector_mode: Literal["sync", "async"] = "sync"
+    """gymnasium's SyncVectorEnv (one process) or AsyncVectorEnv (one process per env)"""
+    max_episode_steps: int = 300
+    """time limit of one episode (the report's max_ep_len)"""
+    update_timesteps: int = 900
+    """environment steps over all envs between updates (the report's update frequency)"""
+    update_epochs: int = 30
+    """epochs over the batch per update (the report's K)"""
+    num_minibatches: int = 1
+    """minibatches per epoch; 1 is the report's single full-batch step"""
+    actor_learning_rate: float = 3e-4
+    """Adam's step size for the actor"""
+    critic_learning_rate: float = 1e-3
+    """Adam's step size for the critic"""
+    gamma: float = 0.99
+    """discount factor"""
+    clip_coef: float = 0.2
+    """the surrogate's clipping range (the report's epsilon)"""
+    ent_coef: float = 0.01
+    """weight of the entropy bonus (the report's beta)"""
+    vf_coef: float = 0.5
+    """weight of the value loss"""
+    hidden_size: int = 64
+    """units in each of the two hidden layers of actor and critic"""
+
+    gae_lambda: float | None = None
+    """GAE's lambda (beyond the report); unset: the report's Monte-Carlo rewards-to-go"""
+    norm_adv: bool = False
+    """normalise advantages per minibatch (beyond the report)"""
+    bootstrap_truncated: bool = False
+    """value the last state when the time limit or the rollout's end cuts an episode (beyond the report)"""
+    max_grad_norm: float | None = None
+    """clip the gradient's global norm to this (beyond the report)"""
+    anneal_lr: bool = False
+    """anneal both learning rates linearly to 0 (beyond the report)"""
+    target_kl: float | None = None
+    """stop an update's epochs once the approximate KL exceeds this (beyond the report)"""
+    norm_obs: bool = False
+    """normalise observations by running statistics, saved with the model (beyond the report)"""
+
+
+def _preset(description: str, **fields) -> tuple[str, Args]:
+    return description, Args(**fields)
+
+
+PRESETS: dict[str, tuple[str, Args]] = {
+    "lunarlander": _preset(
+        "report's best LunarLander setting, K=30, update every 900 steps (the report also says 300 once), "
+        "episodes of at most 300 steps: converges close to 200",
+        exp_name="ppo-lunarlander",
+    ),
+    "lunarlander-epochs-5": _preset(
+        "K=5: converges close to 100 instead of 200 (higher K learns better and faster)",
+        exp_name="ppo-lunarlander-epochs-5",
+        update_epochs=5,
+    ),
+    "lunarlander-update-150": _preset(
+        "update every 150 steps: too frequent, jeopardises the final performance",
+        exp_name="ppo-lunarlander-update-150",
+        update_timesteps=150,
+    ),
+    "lunarlander-update-6000": _preset(
+        "update every 6000 steps: learns, with a higher variance and a lower final mean",
+        exp_name="ppo-lunarlander-update-6000",
+        update_timesteps=6000,
+    ),
+    "lunarlander-actor-lr-3e-3": _preset(
+        "actor lr 3e-3, above the critic's 1e-3: not beneficial (the critic should learn faster)",
+        exp_name="ppo-lunarlander-actor-lr-3e-3",
+        actor_learning_rate=3e-3,
+    ),
+    "cartpole": _preset(
+        "beyond the report: the LunarLander setting on CartPole-v1 with its 500-step episodes",
+        exp_name="ppo-cartpole",
+        env_id="CartPole-v1",
+        max_episode_steps=500,
+        total_timesteps=200_000,
+    ),
+    "lunarlander-fast": _preset(
+        "beyond the report: 8 envs, GAE, 8 minibatches x 10 epochs, bootstrapped cuts; beats the report setting sooner",
+        exp_name="ppo-lunarlander-fast",
+        num_envs=8,
+        max_episode_steps=1000,
+        update_timesteps=2048,
+        update_epochs=10,
+        num_minibatches=8,
+        gae_lambda=0.95,
+        norm_adv=True,
+        bootstrap_truncated=True,
+        max_grad_norm=0.5,
+    ),
+}
+DEFAULT_PRESET = "lunarlander"
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    name = DEFAULT_PRESET
+    if argv and not argv[0].startswith("-"):
+        name = argv.pop(0)
+        if name not in PRESETS:
+            fail(f"unknown preset '{name}'; choose one of: {', '.join(PRESETS)}")
+    listing = "\n".join(f"  {key:<27} {description}" for key, (description, _) in PRESETS.items())
+    description = (
+        f"PPO, discrete actions. Usage: ppo.py [PRESET] [FLAGS]; this is preset '{name}'.\n\n"
+        f"Presets (default '{DEFAULT_PRESET}'):\n{listing}"
+    )
+    args = tyro.cli(Args, default=PRESETS[name][1], args=argv, description=description, prog="ppo.py")
+    try:
+        check_args(args)
+        check_env(args.env_id)
+    except ValueError as error:
+        fail(str(error))
+    return args
+
+
+def fail(message: str) -> None:
+    print(f"ppo.py: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_args(args: Args) -> None:
+    """Raise ValueError, naming the flag, for hyperparameters that cannot train."""
+    positive = ["num_envs", "total_timesteps", "max_episode_steps", "update_timesteps", "update_epochs",
+                "num_minibatches", "hidden_size", "torch_threads"]
+    for name in positive:
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.update_timesteps % args.num_envs:
+        raise ValueError(f"--num-envs ({args.num_envs}) must divide --update-timesteps ({args.update_timesteps})")
+    if args.update_timesteps % args.num_minibatches:
+        raise ValueError(
+            f"--num-minibatches ({args.num_minibatches}) must divide --update-timesteps ({args.update_timesteps})")
+    for name in ["actor_learning_rate", "critic_learning_rate"]:
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not 0 <= args.gamma <= 1:
+        raise ValueError(f"--gamma must lie in [0, 1], got {args.gamma}")
+    if args.gae_lambda is not None and not 0 <= args.gae_lambda <= 1:
+        raise ValueError(f"--gae-lambda must lie in [0, 1], got {args.gae_lambda}")
+    if not args.clip_coef > 0:
+        raise ValueError(f"--clip-coef must be positive, got {args.clip_coef}")
+    if args.ent_coef < 0 or args.vf_coef < 0:
+        raise ValueError("--ent-coef and --vf-coef cannot be negative")
+    for name in ["max_grad_norm", "target_kl"]:
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.bootstrap_truncated and args.gae_lambda is None:
+        # the report's critic learns normalised returns, which are not on the rewards' scale
+        raise ValueError("--bootstrap-truncated needs --gae-lambda (the report's returns are normalised)")
+    if args.eval_episodes < 0:
+        raise ValueError("--eval-episodes cannot be negative")
+
+
+def check_env(env_id: str) -> None:
+    """Raise ValueError unless env_id names a registered environment with discrete actions."""
+    if env_id not in gym.registry:
+        raise ValueError(f"unknown environment id '{env_id}' (not in gymnasium's registry)")
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as error:  # a registered env whose dependency is missing
+        raise ValueError(f"cannot make '{env_id}': {error}") from None
+    action_space = env.action_space
+    env.close()
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise ValueError(f"ppo.py needs a discrete action space; '{env_id}' has {action_space} (see ppo_continuous.py)")
+
+
+def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool, run_dir: str):
+    """A thunk for the vector env: the time limit first, then the video of env 0."""
+
+    def thunk() -> gym.Env:
+        if capture_video and idx == 0:
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # render off-screen, with no display
+            env = gym.make(env_id, max_episode_steps=max_episode_steps, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"))
+        else:
+            env = gym.make(env_id, max_episode_steps=max_episode_steps)
+        return env
+
+    return thunk
+
+
+def make_vector_env(args: Args, run_dir: str) -> gym.vector.VectorEnv:
+    thunks = [make_env(args.env_id, i, args.max_episode_steps, args.capture_video, run_dir) for i in range(args.num_envs)]
+    # Both classes default to next-step autoreset: the step after an episode ends only resets that env.
+    if args.vector_mode == "async":
+        return gym.vector.AsyncVectorEnv(thunks)
+    return gym.vector.SyncVectorEnv(thunks)
+
+
+def mlp(in_dim: int, out_dim: int, hidden_size: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden_size), nn.Tanh(),
+        nn.Linear(hidden_size, hidden_size), nn.Tanh(),
+        nn.Linear(hidden_size, out_dim),
+    )
+
+
+class Agent(nn.Module):
+    """Separate actor (softmax over actions) and critic, as in the report."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden_size: int):
+        super().__init__()
+        self.actor = mlp(obs_dim, n_actions, hidden_size)
+        self.critic = mlp(obs_dim, 1, hidden_size)
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample actions; return them with their log-probabilities and the states' values."""
+        log_probs = torch.log_softmax(self.actor(obs), dim=-1)
+        # inverse-CDF sampling: the same distribution as Categorical.sample, without its overhead
+        u = torch.rand(log_probs.shape[0], 1, device=obs.device)
+        actions = (log_probs.exp().cumsum(-1) < u).sum(-1).clamp_(max=log_probs.shape[-1] - 1)
+        return actions, log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1), self.value(obs)
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Log-probabilities of `actions`, the policy's entropy, and the values, with gradients."""
+        log_probs = torch.log_softmax(self.actor(obs), dim=-1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1)
+        return log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1), entropy, self.value(obs)
+
+
+class RunningMeanStd:
+    """Running mean and variance of observations (Chan et al.'s parallel update)."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        self.mean = np.zeros(shape, dtype=np.float64)
+        self.var = np.ones(shape, dtype=np.float64)
+        self.count = 1e-4
+
+    def update(self, batch: np.ndarray) -> None:
+        batch_mean, batch_var, batch_count = batch.mean(0), batch.var(0), batch.shape[0]
+        delta, total = batch_mean - self.mean, self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        self.var = (self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total) / total
+        self.count = total
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        return np.clip((obs - self.mean) / np.sqrt(self.var + 1e-8), -10.0, 10.0).astype(np.float32)
+
+
+def cut_value_weights(terminations: np.ndarray, truncations: np.ndarray, bootstrap_truncated: bool) -> np.ndarray:
+    """Weight of V(s_{t+1}) at an episode's cut: 0 at terminations, and at truncations unless asked."""
+    return np.where(terminations, 0.0, float(bootstrap_truncated) * truncations)
+
+
+def discounted_returns(
+    rewards: np.ndarray,
+    terminations: np.ndarray,
+    truncations: np.ndarray,
+    next_values: np.ndarray,
+    gamma: float,
+    bootstrap_truncated: bool,
+) -> np.ndarray:
+    """Monte-Carlo rewards-to-go over a rollout of shape [steps, envs], reset at every episode end.
+
+    The caller marks the rollout's last step as truncated where no episode ended there, so a
+    return never runs past the data. At a truncation the return continues as V(s_{t+1}) when
+    `bootstrap_truncated`, else as 0 (the report's estimator treats every cut as terminal).
+    """
+    returns = np.zeros_like(rewards, dtype=np.float64)
+    future = np.zeros(rewards.shape[1])
+    ends = terminations | truncations
+    cut_weights = cut_value_weights(terminations, truncations, bootstrap_truncated)
+    for t in reversed(range(len(rewards))):
+        future = np.where(ends[t], cut_weights[t] * next_values[t], future)
+        returns[t] = rewards[t] + gamma * future
+        future = returns[t]
+    return returns
+
+
+def gae_advantages(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    terminations: np.ndarray,
+    truncations: np.ndarray,
+    next_values: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+    bootstrap_truncated: bool,
+) -> np.ndarray:
+    """Generalised advantage estimates over a rollout [steps, envs], with the cuts of
+    `discounted_returns`; next_values[t] is V(s_{t+1})."""
+    advantages = np.zeros_like(rewards, dtype=np.float64)
+    last = np.zeros(rewards.shape[1])
+    ends = terminations | truncations
+    next_weights = np.where(ends, cut_value_weights(terminations, truncations, bootstrap_truncated), 1.0)
+    for t in reversed(range(len(rewards))):
+        delta = rewards[t] + gamma * next_weights[t] * next_values[t] - values[t]
+        last = delta + gamma * gae_lambda * (1.0 - ends[t]) * last
+        advantages[t] = last
+    return advantages
+
+
+def normalize(x: np.ndarray) -> np.ndarray:
+    """Zero mean, unit std (the report normalises its returns this way before every update)."""
+    return (x - x.mean()) / (x.std() + 1e-7)
+
+
+def clipped_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
+    """PPO's clipped surrogate, negated for gradient descent: -E[min(r A, clip(r, 1-eps, 1+eps) A)]."""
+    unclipped = ratio * advantages
+    clipped = torch.clamp(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantages
+    return -torch.min(unclipped, clipped).mean()
+
+
+def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:
+    """1 - Var(target - predicted) / Var(target): 1 is perfect, 0 no better than the mean."""
+    target_var = np.var(target)
+    return float("nan") if target_var == 0 else float(1 - np.var(target - predicted) / target_var)
+
+
+class Progress:
+    """A tqdm bar on a terminal; elsewhere (logs, CI) a plain line every few seconds."""
+
+    def __init__(self, total_timesteps: int, every_seconds: float = 5.0):
+        self.bar = None
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total_timesteps, unit="step", unit_scale=True, dynamic_ncols=True)
+        self.every_seconds = every_seconds
+        self.next_print = time.perf_counter() + every_seconds
+
+    def update(self, global_step: int, recent_return: float, sps: int) -> None:
+        if self.bar is not None:
+            self.bar.update(min(global_step, self.bar.total) - self.bar.n)
+            self.bar.set_postfix(ret=f"{recent_return:.1f}", sps=sps)
+        elif time.perf_counter() >= self.next_print:
+            print(f"step {global_step} mean return {recent_return:.1f} SPS {sps}", flush=True)
+            self.next_print = time.perf_counter() + self.every_seconds
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def evaluate_policy(agent: Agent, obs_rms: RunningMeanStd | None, args: Args, device: torch.device) -> np.ndarray:
+    """Returns of `args.eval_episodes` greedy (argmax) episodes on a fresh env seeded apart from training."""
+    env = gym.make(args.env_id, max_episode_steps=args.max_episode_steps)
+    returns = []
+    obs, _ = env.reset(seed=args.seed + 100_000)
+    while len(returns) < args.eval_episodes:
+        episode_return, done = 0.0, False
+        while not done:
+            x = obs_rms.normalize(obs[None]) if obs_rms is not None else obs[None].astype(np.float32)
+            with torch.inference_mode():
+                action = agent.actor(torch.as_tensor(x, device=device)).argmax(-1).item()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            episode_return += float(reward)
+            done = terminated or truncated
+        returns.append(episode_return)
+        obs, _ = env.reset()
+    env.close()
+    return np.array(returns)
+
+
+def main(args: Args) -> dict:
+    """Train; return a summary (run folder, steps, episodes, returns, SPS, interrupted)."""
+    check_args(args)
+    check_env(args.env_id)
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, run_name)
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+    )
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    if args.cuda and device.type == "cpu":
+        print("CUDA is not available; training on the CPU", file=sys.stderr)
+
+    envs = make_vector_env(args, run_dir)
+    envs.action_space.seed(args.seed)
+    obs_dim = int(np.prod(envs.single_observation_space.shape))
+    n_actions = int(envs.single_action_space.n)
+    agent = Agent(obs_dim, n_actions, args.hidden_size).to(device)
+    optimizer = torch.optim.Adam([
+        {"params": agent.actor.parameters(), "lr": args.actor_learning_rate},
+        {"params": agent.critic.parameters(), "lr": args.critic_learning_rate},
+    ])
+    initial_lrs = [args.actor_learning_rate, args.critic_learning_rate]
+    obs_rms = RunningMeanStd((obs_dim,)) if args.norm_obs else None
+    minibatch_rng = np.random.default_rng(args.seed)
+
+    # Rollout storage, preallocated: [steps, envs]. `real` is False on autoreset steps, which
+    # gymnasium spends resetting an env whose episode ended: no transition, left out of the loss.
+    num_steps = args.update_timesteps // args.num_envs
+    obs_buf = np.zeros((num_steps, args.num_envs, obs_dim), dtype=np.float32)
+    actions_buf = np.zeros((num_steps, args.num_envs), dtype=np.int64)
+    logprobs_buf = np.zeros((num_steps, args.num_envs), dtype=np.float32)
+    values_buf = np.zeros((num_steps, args.num_envs), dtype=np.float32)
+    rewards_buf = np.zeros((num_steps, args.num_envs), dtype=np.float64)
+    terminations_buf = np.zeros((num_steps, args.num_envs), dtype=bool)
+    truncations_buf = np.zeros((num_steps, args.num_envs), dtype=bool)
+    real_buf = np.zeros((num_steps, args.num_envs), dtype=bool)
+
+    global_step = updates = 0
+    episode_returns = np.zeros(args.num_envs)
+    episode_lengths = np.zeros(args.num_envs, dtype=np.int64)
+    autoreset = np.zeros(args.num_envs, dtype=bool)
+    all_returns: list[float] = []
+    episode_seconds: list[float] = []
+    recent_returns: deque[float] = deque(maxlen=100)
+    progress = Progress(args.total_timesteps)
+    interrupted = False
+    num_updates = -(-args.total_timesteps // args.update_timesteps)
+    start_time = time.perf_counter()
+
+    raw_obs, _ = envs.reset(seed=args.seed)
+    if obs_rms is not None:
+        obs_rms.update(raw_obs)
+    obs = obs_rms.normalize(raw_obs) if obs_rms is not None else raw_obs
+    try:
+        while global_step < args.total_timesteps:
+            if args.anneal_lr:
+                for group, lr in zip(optimizer.param_groups, initial_lrs):
+                    group["lr"] = lr * max(1.0 - updates / num_updates, 0.0)
+
+            for step in range(num_steps):
+                obs_buf[step] = obs
+                real_buf[step] = ~autoreset
+                with torch.inference_mode():
+                    actions, logprobs, values = agent.act(torch.from_numpy(obs).to(device))
+                actions = actions.cpu().numpy()
+                actions_buf[step] = actions
+                logprobs_buf[step] = logprobs.cpu().numpy()
+                values_buf[step] = values.cpu().numpy()
+
+                raw_obs, rewards, terminations, truncations, _ = envs.step(actions)
+                real = ~autoreset
+                rewards_buf[step] = rewards
+                terminations_buf[step] = terminations
+                truncations_buf[step] = truncations
+                global_step += int(real.sum())
+                episode_returns += np.where(real, rewards, 0.0)
+                episode_lengths += real
+
+                dones = terminations | truncations
+                if dones.any():
+                    for i in np.flatnonzero(dones):
+                        ret, length = float(episode_returns[i]), int(episode_lengths[i])
+                        all_returns.append(ret)
+                        episode_seconds.append(time.perf_counter() - start_time)
+                        recent_returns.append(ret)
+                        writer.add_scalar("charts/episodic_return", ret, global_step)
+                        writer.add_scalar("charts/episodic_length", length, global_step)
+                    episode_returns[dones] = 0.0
+                    episode_lengths[dones] = 0
+                autoreset = dones
+                if obs_rms is not None:
+                    obs_rms.update(raw_obs)
+                obs = obs_rms.normalize(raw_obs) if obs_rms is not None else raw_obs
+
+            # V(s_{t+1}) for every stored step: the next row's value, and after the last row the
+            # value of the observation the rollout stops at. On a step that ended an episode the
+            # next row is the autoreset step, whose observation is the episode's final one.
+            with torch.inference_mode():
+                last_values = agent.value(torch.from_numpy(obs).to(device)).cpu().numpy()
+            next_values = np.concatenate([values_buf[1:], last_values[None]], axis=0)
+            truncations_cut = truncations_buf.copy()
+            truncations_cut[-1] |= ~terminations_buf[-1]  # the rollout's end cuts every episode still running
+
+            if args.gae_lambda is None:
+                returns = discounted_returns(rewards_buf, terminations_buf, truncations_cut, next_values, args.gamma,
+                                             args.bootstrap_truncated)
+                returns[real_buf] = normalize(returns[real_buf])
+                advantages = returns - values_buf
+            else:
+                advantages = gae_advantages(rewards_buf, values_buf, terminations_buf, truncations_cut, next_values,
+                                            args.gamma, args.gae_lambda, args.bootstrap_truncated)
+                returns = advantages + values_buf
+
+            b_obs = torch.from_numpy(obs_buf[real_buf]).to(device)
+            b_actions = torch.from_numpy(actions_buf[real_buf]).to(device)
+            b_logprobs = torch.from_numpy(logprobs_buf[real_buf]).to(device)
+            b_advantages = torch.from_numpy(advantages[real_buf].astype(np.float32)).to(device)
+            b_returns = torch.from_numpy(returns[real_buf].astype(np.float32)).to(device)
+            batch_size = len(b_obs)
+
+            clipfracs, approx_kl = [], torch.tensor(0.0)
+            for epoch in range(args.update_epochs):
+                order = minibatch_rng.permutation(batch_size) if args.num_minibatches > 1 else np.arange(batch_size)
+                for mb in np.array_split(order, args.num_minibatches):
+                    new_logprobs, entropy, new_values = agent.evaluate(b_obs[mb], b_actions[mb])
+                    log_ratio = new_logprobs - b_logprobs[mb]
+                    ratio = log_ratio.exp()
+                    with torch.no_grad():
+                        approx_kl = ((ratio - 1) - log_ratio).mean()
+                        clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+                    mb_advantages = b_advantages[mb]
+                    if args.norm_adv:
+                        mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+                    policy_loss = clipped_policy_loss(ratio, mb_advantages, args.clip_coef)
+                    value_loss = ((new_values - b_returns[mb]) ** 2).mean()
+                    entropy_loss = entropy.mean()
+                    loss = policy_loss + args.vf_coef * value_loss - args.ent_coef * entropy_loss
+                    optimizer.zero_grad()
+                    loss.backward()
+                    if args.max_grad_norm is not None:
+                        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                if args.target_kl is not None and approx_kl.item() > args.target_kl:
+                    break
+            updates += 1
+
+            sps = int(global_step / (time.perf_counter() - start_time))
+            writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("losses/policy_loss", policy_loss.item(), global_step)
+            writer.add_scalar("losses/value_loss", value_loss.item(), global_step)
+            writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+            writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+            writer.add_scalar("losses/clipfrac", float(np.mean(clipfracs)), global_step)
+            writer.add_scalar("losses/explained_variance",
+                              explained_variance(values_buf[real_buf], returns[real_buf]), global_step)
+            progress.update(global_step, float(np.mean(recent_returns)) if recent_returns else 0.0, sps)
+    except KeyboardInterrupt:
+        interrupted = True
+        print(f"\ninterrupted at step {global_step}; closing the run", file=sys.stderr)
+    finally:
+        sps = int(global_step / max(time.perf_counter() - start_time, 1e-9))
+        writer.add_scalar("charts/SPS", sps, global_step)
+        progress.close()
+        try:
+            envs.close(terminate=interrupted) if args.vector_mode == "async" else envs.close()
+        except Exception:  # workers that died with the interrupt cannot be closed politely
+            pass
+        model_path = None
+        if args.save_model:
+            model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
+            obs_stats = None if obs_rms is None else {"mean": obs_rms.mean, "var": obs_rms.var, "count": obs_rms.count}
+            torch.save({"agent": agent.state_dict(), "obs_rms": obs_stats}, model_path)
+        writer.flush()
+
+    eval_returns = None
+    if args.eval_episodes and not interrupted:
+        eval_returns = evaluate_policy(agent, obs_rms, args, device)
+        for i, ret in enumerate(eval_returns):
+            writer.add_scalar("eval/episodic_return", ret, i)
+        print(f"eval: mean return {eval_returns.mean():.1f} +/- {eval_returns.std():.1f} over {len(eval_returns)} greedy episodes")
+    writer.close()
+
+    return {
+        "run_dir": run_dir,
+        "global_step": global_step,
+        "updates": updates,
+        "episodes": len(all_returns),
+        "episode_returns": all_returns,
+        "episode_seconds": episode_seconds,
+        "mean_recent_return": float(np.mean(recent_returns)) if recent_returns else float("nan"),
+        "sps": sps,
+        "seconds": time.perf_counter() - start_time,
+        "interrupted": interrupted,
+        "model_path": model_path,
+        "agent": agent,
+        "eval_returns": eval_returns,
+    }
+
+
+if __name__ == "__main__":
+    summary = main(cli())
+    print(f"run folder: {summary['run_dir']}")
+    print(f"episodes {summary['episodes']}, steps {summary['global_step']}, "
+          f"mean return of the last 100 episodes {summary['mean_recent_return']:.1f}, SPS {summary['sps']}")
+    print(f"view it with: tensorboard --logdir {os.path.dirname(summary['run_dir'])}")
+    sys.exit(130 if summary["interrupted"] else 0)

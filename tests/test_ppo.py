@@ -1,0 +1,243 @@
+"""Tests of cleanrl_style/ppo.py: returns, advantages and the loss on hand-built cases, the
+rollout on a hand-countable environment, the CLI, the TensorBoard file and one learning run."""
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import COUNTING_ENV_ID, assert_cli_error, interrupt_run, read_events, scalar_tags, text_tags
+
+TAGS = {
+    "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
+    "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
+    "losses/explained_variance",
+}
+
+F, T = False, True
+
+
+def column(*values):
+    """A one-env rollout [steps, 1]."""
+    return np.array(values, dtype=np.float64)[:, None]
+
+
+def flags(*values):
+    return np.array(values, dtype=bool)[:, None]
+
+
+# --- returns and advantages --------------------------------------------------------------------
+
+
+def test_rewards_to_go_over_a_rollout_cut_at_its_end(ppo):
+    returns = ppo.discounted_returns(column(1, 1, 1), flags(F, F, F), flags(F, F, T), column(9, 9, 9), 0.5, False)
+    np.testing.assert_allclose(returns, column(1.75, 1.5, 1.0))
+
+
+def test_rewards_to_go_reset_where_an_episode_ends_mid_rollout(ppo):
+    returns = ppo.discounted_returns(column(1, 2, 3, 4), flags(F, T, F, F), flags(F, F, F, T), column(9, 9, 9, 9),
+                                     0.5, False)
+    np.testing.assert_allclose(returns, column(1 + 0.5 * 2, 2, 3 + 0.5 * 4, 4))
+
+
+def test_truncation_bootstraps_only_when_asked(ppo):
+    rewards, terminations, truncations = column(1, 2, 3), flags(F, F, F), flags(F, T, T)
+    next_values = column(100, 10, 20)  # V(s_{t+1}); s_2 is the final obs of the truncated episode
+    without = ppo.discounted_returns(rewards, terminations, truncations, next_values, 0.5, False)
+    np.testing.assert_allclose(without, column(2, 2, 3))
+    with_bootstrap = ppo.discounted_returns(rewards, terminations, truncations, next_values, 0.5, True)
+    np.testing.assert_allclose(with_bootstrap, column(1 + 0.5 * 7, 2 + 0.5 * 10, 3 + 0.5 * 20))
+
+
+def test_two_envs_do_not_mix(ppo):
+    rewards = np.array([[1.0, 10.0], [2.0, 20.0], [3.0, 30.0]])
+    terminations = np.array([[T, F], [F, F], [F, T]])
+    truncations = np.array([[F, F], [F, F], [T, F]])
+    returns = ppo.discounted_returns(rewards, terminations, truncations, np.zeros((3, 2)), 0.5, False)
+    np.testing.assert_allclose(returns, [[1, 10 + 0.5 * 20 + 0.25 * 30], [2 + 0.5 * 3, 20 + 0.5 * 30], [3, 30]])
+
+
+def test_gae_on_a_hand_built_rollout(ppo):
+    rewards, values, next_values = column(1, 1), column(0.5, 0.5), column(0.5, 2.0)
+    terminations, truncations = flags(F, F), flags(F, T)
+    # deltas: 1 + 0.5 * 0.5 - 0.5 = 0.75 and, bootstrapped, 1 + 0.5 * 2 - 0.5 = 1.5
+    bootstrapped = ppo.gae_advantages(rewards, values, terminations, truncations, next_values, 0.5, 0.5, True)
+    np.testing.assert_allclose(bootstrapped, column(0.75 + 0.25 * 1.5, 1.5))
+    cut = ppo.gae_advantages(rewards, values, terminations, truncations, next_values, 0.5, 0.5, False)
+    np.testing.assert_allclose(cut, column(0.75 + 0.25 * 0.5, 0.5))
+    ended = ppo.gae_advantages(rewards, values, flags(T, F), truncations, next_values, 0.5, 0.5, False)
+    np.testing.assert_allclose(ended, column(0.5, 0.5))
+
+
+def test_gae_with_lambda_1_is_the_monte_carlo_advantage(ppo):
+    rng = np.random.default_rng(0)
+    rewards, values = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    terminations, truncations = rng.random((20, 3)) < 0.1, rng.random((20, 3)) < 0.1
+    truncations[-1] |= ~terminations[-1]
+    next_values = np.concatenate([values[1:], rng.normal(size=(1, 3))])
+    for bootstrap in (False, True):
+        gae = ppo.gae_advantages(rewards, values, terminations, truncations, next_values, 0.9, 1.0, bootstrap)
+        mc = ppo.discounted_returns(rewards, terminations, truncations, next_values, 0.9, bootstrap) - values
+        np.testing.assert_allclose(gae, mc)
+
+
+def test_returns_normalisation(ppo):
+    normalised = ppo.normalize(np.array([1.0, 2.0, 3.0, 6.0]))
+    assert normalised.mean() == pytest.approx(0.0) and normalised.std() == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(normalised, (np.array([1, 2, 3, 6]) - 3) / np.std([1, 2, 3, 6]), rtol=1e-6)
+
+
+def test_clipped_loss_where_clipping_binds(ppo):
+    ratio = torch.tensor([1.5, 0.5, 0.5, 1.1], requires_grad=True)
+    advantages = torch.tensor([1.0, 1.0, -1.0, 2.0])
+    loss = ppo.clipped_policy_loss(ratio, advantages, 0.2)
+    # terms: min(1.5, 1.2) = 1.2 (clipped), min(0.5, 0.8) = 0.5, min(-0.5, -0.8) = -0.8 (clipped), 2.2
+    assert loss.item() == pytest.approx(-(1.2 + 0.5 - 0.8 + 2.2) / 4)
+    loss.backward()
+    # a clipped term passes no gradient to the ratio
+    torch.testing.assert_close(ratio.grad, torch.tensor([0.0, -0.25, 0.0, -0.5]))
+
+
+def test_explained_variance(ppo):
+    assert ppo.explained_variance(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0])) == 1.0
+    assert ppo.explained_variance(np.full(3, 2.0), np.array([1.0, 2.0, 3.0])) == 0.0
+
+
+def test_running_mean_std_matches_numpy(ppo):
+    rng = np.random.default_rng(1)
+    data = rng.normal(3.0, 2.0, size=(300, 2))
+    rms = ppo.RunningMeanStd((2,))
+    for chunk in np.split(data, 30):
+        rms.update(chunk)
+    np.testing.assert_allclose(rms.mean, data.mean(0), rtol=1e-4)
+    np.testing.assert_allclose(rms.var, data.var(0), rtol=1e-4)
+
+
+# --- the rollout on a hand-countable environment -------------------------------------------
+
+
+def test_autoreset_steps_are_no_transitions(ppo, tmp_path):
+    # as in test_ddqn: env 0 (L=3) and env 1 (L=4) end episodes at vector steps 3, 7, 11 and 4, 9, 14;
+    # two updates of 7 vector steps each hold 11 + 12 real transitions
+    args = dataclasses.replace(ppo.Args(), env_id=COUNTING_ENV_ID, num_envs=2, update_timesteps=14,
+                               total_timesteps=20, update_epochs=1, max_episode_steps=100, runs_dir=str(tmp_path))
+    summary = ppo.main(args)
+    assert summary["updates"] == 2 and summary["global_step"] == 23
+    assert summary["episode_returns"] == [6.0, 10.0, 6.0, 10.0, 6.0, 10.0]
+
+
+# --- presets and command line -------------------------------------------------------------------
+
+LUNARLANDER = dict(env_id="LunarLander-v3", update_epochs=30, update_timesteps=900, max_episode_steps=300,
+                   total_timesteps=1_000_000, clip_coef=0.2, gamma=0.99, actor_learning_rate=3e-4,
+                   critic_learning_rate=1e-3, num_envs=1, num_minibatches=1, ent_coef=0.01, vf_coef=0.5,
+                   hidden_size=64, gae_lambda=None, norm_adv=False, bootstrap_truncated=False, max_grad_norm=None,
+                   anneal_lr=False, target_kl=None, norm_obs=False)
+REPORT_PRESETS = {
+    "lunarlander": LUNARLANDER,
+    "lunarlander-epochs-5": {**LUNARLANDER, "update_epochs": 5},
+    "lunarlander-update-150": {**LUNARLANDER, "update_timesteps": 150},
+    "lunarlander-update-6000": {**LUNARLANDER, "update_timesteps": 6000},
+    "lunarlander-actor-lr-3e-3": {**LUNARLANDER, "actor_learning_rate": 3e-3},
+    "cartpole": {**LUNARLANDER, "env_id": "CartPole-v1", "max_episode_steps": 500, "total_timesteps": 200_000},
+}
+
+
+@pytest.mark.parametrize("preset", sorted(REPORT_PRESETS))
+def test_report_presets_parse_to_the_reports_values(ppo, preset):
+    args = ppo.cli([preset])
+    assert {name: getattr(args, name) for name in REPORT_PRESETS[preset]} == REPORT_PRESETS[preset]
+
+
+def test_every_preset_is_known_and_valid(ppo):
+    assert set(ppo.PRESETS) == set(REPORT_PRESETS) | {"lunarlander-fast"}
+    for name, (description, args) in ppo.PRESETS.items():
+        ppo.check_args(args)
+        assert description and args.exp_name == f"ppo-{name}"
+    assert "300" in ppo.PRESETS["lunarlander"][0] and "900" in ppo.PRESETS["lunarlander"][0]
+
+
+def test_no_preset_means_lunarlander_and_flags_override(ppo):
+    assert ppo.cli([]) == ppo.cli(["lunarlander"])
+    args = ppo.cli(["lunarlander-epochs-5", "--gae-lambda", "0.9", "--target-kl", "0.02", "--norm-obs"])
+    assert (args.update_epochs, args.gae_lambda, args.target_kl, args.norm_obs) == (5, 0.9, 0.02, True)
+
+
+BAD_INPUTS = [
+    (["no-such-preset"], "unknown preset 'no-such-preset'"),
+    (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+    (["--env-id", "Pendulum-v1"], "needs a discrete action space"),
+    (["--num-envs", "0"], "--num-envs must be at least 1"),
+    (["--update-epochs", "0"], "--update-epochs must be at least 1"),
+    (["--num-envs", "7"], "--num-envs (7) must divide --update-timesteps (900)"),
+    (["--num-minibatches", "7"], "--num-minibatches (7) must divide --update-timesteps (900)"),
+    (["--actor-learning-rate", "0"], "--actor-learning-rate must be positive"),
+    (["--gamma", "2"], "--gamma must lie in [0, 1]"),
+    (["--gae-lambda", "1.5"], "--gae-lambda must lie in [0, 1]"),
+    (["--clip-coef", "0"], "--clip-coef must be positive"),
+    (["--bootstrap-truncated"], "--bootstrap-truncated needs --gae-lambda"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_INPUTS, ids=[" ".join(argv) for argv, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_and_exit_2(ppo, capsys, argv, message):
+    assert_cli_error(ppo, argv, message, capsys)
+
+
+# --- TensorBoard, seeding, model, interruption ----------------------------------------------
+
+
+def short_args(ppo, tmp_path, *flags):
+    return ppo.cli(["cartpole", "--runs-dir", str(tmp_path), "--total-timesteps", "1700", "--update-epochs", "3",
+                    *flags])
+
+
+@pytest.mark.parametrize("vector_mode", ["sync", "async"])
+def test_short_run_writes_every_tag(ppo, tmp_path, vector_mode):
+    summary = ppo.main(short_args(ppo, tmp_path, "--num-envs", "2", "--vector-mode", vector_mode))
+    assert summary["updates"] == 2 and summary["global_step"] >= 1700
+    assert TAGS <= scalar_tags(summary["run_dir"])
+    assert "hyperparameters" in text_tags(summary["run_dir"])
+    returns = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/episodic_return")]
+    assert returns == pytest.approx(summary["episode_returns"])
+
+
+def test_beyond_the_report_flags_run(ppo, tmp_path):
+    summary = ppo.main(short_args(ppo, tmp_path, "--gae-lambda", "0.95", "--norm-adv", "--bootstrap-truncated",
+                                  "--max-grad-norm", "0.5", "--anneal-lr", "--target-kl", "0.01", "--norm-obs",
+                                  "--num-minibatches", "4", "--save-model", "--eval-episodes", "2"))
+    lrs = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/actor_learning_rate")]
+    assert lrs == pytest.approx([3e-4, 1.5e-4])  # annealed linearly over the 2 updates
+    saved = torch.load(summary["model_path"], weights_only=False)
+    assert saved["obs_rms"]["count"] > 1700 and len(summary["eval_returns"]) == 2
+
+
+def test_same_seed_same_returns(ppo, tmp_path):
+    first = ppo.main(short_args(ppo, tmp_path, "--seed", "3"))
+    second = ppo.main(short_args(ppo, tmp_path, "--seed", "3"))
+    other = ppo.main(short_args(ppo, tmp_path, "--seed", "4"))
+    assert first["episode_returns"] == second["episode_returns"]
+    for a, b in zip(first["agent"].parameters(), second["agent"].parameters()):
+        assert torch.equal(a, b)
+    assert first["episode_returns"] != other["episode_returns"]
+
+
+def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
+    returncode, out, err, run_dir = interrupt_run("ppo", ["cartpole", "--save-model"], tmp_path)
+    assert returncode == 130 and "Traceback" not in err, err
+    assert {"charts/episodic_return", "losses/policy_loss"} <= scalar_tags(run_dir)
+    assert os.path.exists(os.path.join(run_dir, "ppo-cartpole.cleanrl_model"))
+
+
+# --- learning -----------------------------------------------------------------------------------
+
+
+def test_cartpole_learns(ppo, tmp_path):
+    # Random play averages about 22. The `cartpole` preset (the report's LunarLander setting on
+    # CartPole) reached a last-100 mean of 488 at its 200k steps with seed 1; at the 100k steps
+    # run here, seeds 1, 2, 3 gave 419, 382 and 462. A bar of 250 is 11x random play and far
+    # enough below 419 that another platform's floating point still passes unless learning broke.
+    summary = ppo.main(ppo.cli(["cartpole", "--seed", "1", "--total-timesteps", "100000", "--runs-dir", str(tmp_path)]))
+    assert summary["mean_recent_return"] >= 250

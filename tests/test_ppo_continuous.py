@@ -1,0 +1,145 @@
+"""Tests of cleanrl_style/ppo_continuous.py: the std schedule, the Gaussian, presets, bad input
+and short runs. The returns, advantages and loss are the same functions as in ppo.py, checked
+in test_ppo.py; here they are checked to agree."""
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import assert_cli_error, interrupt_run, read_events, scalar_tags, text_tags
+
+TAGS = {
+    "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
+    "charts/action_std", "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
+    "losses/clipfrac", "losses/explained_variance",
+}
+
+
+@pytest.mark.parametrize("step, std", [(0, 0.6), (249_999, 0.6), (250_000, 0.55), (500_000, 0.5),
+                                       (2_250_000, 0.15), (2_500_000, 0.1), (3_000_000, 0.1)])
+def test_std_schedule_at_chosen_steps(ppo_continuous, step, std):
+    assert ppo_continuous.action_std_at(step, 0.6, 0.05, 0.1, 250_000) == std
+
+
+def test_gaussian_log_prob_and_entropy_match_torch(ppo_continuous):
+    agent = ppo_continuous.Agent(3, 2, 8, learn_std=False, action_std_init=0.6)
+    obs, actions = torch.randn(5, 3), torch.randn(5, 2)
+    logprobs, entropy, _ = agent.evaluate(obs, actions, 0.4)
+    reference = torch.distributions.Normal(agent.actor(obs), 0.4)
+    torch.testing.assert_close(logprobs, reference.log_prob(actions).sum(-1))
+    torch.testing.assert_close(entropy, reference.entropy().sum(-1))
+
+
+def test_learned_std_starts_at_its_init_and_gets_gradients(ppo_continuous):
+    agent = ppo_continuous.Agent(3, 2, 8, learn_std=True, action_std_init=0.5)
+    torch.testing.assert_close(agent.std(0.123), torch.full((2,), 0.5))
+    logprobs, entropy, _ = agent.evaluate(torch.randn(4, 3), torch.randn(4, 2), 0.123)
+    (logprobs.sum() + entropy.sum()).backward()
+    assert agent.log_std.grad is not None and agent.log_std.grad.abs().sum() > 0
+
+
+def test_returns_functions_agree_with_ppo(ppo, ppo_continuous):
+    rng = np.random.default_rng(0)
+    rewards, values, next_values = rng.normal(size=(3, 10, 2))
+    terminations, truncations = rng.random((2, 10, 2)) < 0.2
+    for bootstrap in (False, True):
+        np.testing.assert_array_equal(
+            ppo.discounted_returns(rewards, terminations, truncations, next_values, 0.9, bootstrap),
+            ppo_continuous.discounted_returns(rewards, terminations, truncations, next_values, 0.9, bootstrap))
+        np.testing.assert_array_equal(
+            ppo.gae_advantages(rewards, values, terminations, truncations, next_values, 0.9, 0.8, bootstrap),
+            ppo_continuous.gae_advantages(rewards, values, terminations, truncations, next_values, 0.9, 0.8, bootstrap))
+
+
+BIPEDALWALKER = dict(env_id="BipedalWalker-v3", update_epochs=80, update_timesteps=6000, max_episode_steps=1500,
+                     total_timesteps=3_000_000, action_std_init=0.6, action_std_decay_rate=0.05, action_std_min=0.1,
+                     action_std_decay_freq=250_000, clip_coef=0.2, gamma=0.99, actor_learning_rate=3e-4,
+                     critic_learning_rate=1e-3, num_envs=1, num_minibatches=1, ent_coef=0.01, vf_coef=0.5,
+                     hidden_size=64, gae_lambda=None, norm_adv=False, bootstrap_truncated=False, max_grad_norm=None,
+                     anneal_lr=False, target_kl=None, norm_obs=False, learn_std=False)
+REPORT_PRESETS = {
+    "bipedalwalker": BIPEDALWALKER,
+    "bipedalwalker-epochs-10": {**BIPEDALWALKER, "update_epochs": 10},
+    "bipedalwalker-update-1500": {**BIPEDALWALKER, "update_timesteps": 1500},
+    "bipedalwalker-update-30000": {**BIPEDALWALKER, "update_timesteps": 30_000},
+    "bipedalwalker-actor-lr-3e-3": {**BIPEDALWALKER, "actor_learning_rate": 3e-3},
+}
+
+
+@pytest.mark.parametrize("preset", sorted(REPORT_PRESETS))
+def test_report_presets_parse_to_the_reports_values(ppo_continuous, preset):
+    args = ppo_continuous.cli([preset])
+    assert {name: getattr(args, name) for name in REPORT_PRESETS[preset]} == REPORT_PRESETS[preset]
+
+
+def test_every_preset_is_known_and_valid(ppo_continuous):
+    assert set(ppo_continuous.PRESETS) == set(REPORT_PRESETS) | {"bipedalwalker-fast"}
+    for name, (description, args) in ppo_continuous.PRESETS.items():
+        ppo_continuous.check_args(args)
+        assert description and args.exp_name == f"ppo-{name}"
+    assert ppo_continuous.cli([]) == ppo_continuous.cli(["bipedalwalker"])
+
+
+BAD_INPUTS = [
+    (["no-such-preset"], "unknown preset 'no-such-preset'"),
+    (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+    (["--env-id", "CartPole-v1"], "needs a continuous (Box) action space"),
+    (["--action-std-min", "0.7"], "--action-std-min (0.7) <= --action-std-init (0.6)"),
+    (["--action-std-min", "0"], "0 < --action-std-min"),
+    (["--action-std-decay-rate", "-0.1"], "--action-std-decay-rate cannot be negative"),
+    (["--action-std-decay-freq", "0"], "--action-std-decay-freq must be at least 1"),
+    (["--num-envs", "7"], "--num-envs (7) must divide --update-timesteps (6000)"),
+    (["--num-minibatches", "7"], "--num-minibatches (7) must divide --update-timesteps (6000)"),
+    (["--update-epochs", "0"], "--update-epochs must be at least 1"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_INPUTS, ids=[" ".join(argv) for argv, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_and_exit_2(ppo_continuous, capsys, argv, message):
+    assert_cli_error(ppo_continuous, argv, message, capsys)
+
+
+def pendulum_args(ppo_continuous, tmp_path, *flags):
+    """Two updates of 400 steps on Pendulum, whose episodes are cut at 200 steps: fast and continuous."""
+    return ppo_continuous.cli(["--env-id", "Pendulum-v1", "--max-episode-steps", "200", "--update-timesteps", "400",
+                               "--update-epochs", "3", "--total-timesteps", "700", "--action-std-decay-freq", "400",
+                               "--runs-dir", str(tmp_path), *flags])
+
+
+@pytest.mark.parametrize("vector_mode", ["sync", "async"])
+def test_short_run_writes_every_tag(ppo_continuous, tmp_path, vector_mode):
+    summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--num-envs", "2",
+                                                "--vector-mode", vector_mode))
+    assert summary["updates"] == 2 and summary["episodes"] == 2  # one 200-step episode per env
+    assert TAGS <= scalar_tags(summary["run_dir"])
+    assert "hyperparameters" in text_tags(summary["run_dir"])
+    stds = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/action_std")]
+    assert stds == pytest.approx([0.6, 0.55])  # the std at the end of each rollout
+
+
+def test_learned_std_and_the_other_flags_run(ppo_continuous, tmp_path):
+    summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--learn-std", "--gae-lambda", "0.95",
+                                                "--norm-adv", "--bootstrap-truncated", "--norm-obs", "--anneal-lr",
+                                                "--max-grad-norm", "0.5", "--num-minibatches", "4", "--save-model",
+                                                "--eval-episodes", "1"))
+    saved = torch.load(summary["model_path"], weights_only=False)
+    assert "log_std" in saved["agent"] and saved["obs_rms"] is not None
+    assert len(summary["eval_returns"]) == 1
+
+
+def test_same_seed_same_returns(ppo_continuous, tmp_path):
+    first = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--seed", "5"))
+    second = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--seed", "5"))
+    other = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--seed", "6"))
+    assert first["episode_returns"] == second["episode_returns"]
+    assert first["episode_returns"] != other["episode_returns"]
+
+
+def test_ctrl_c_keeps_the_log(tmp_path):
+    returncode, _, err, run_dir = interrupt_run("ppo_continuous", ["--env-id", "Pendulum-v1", "--save-model"],
+                                                tmp_path, after_seconds=3)
+    assert returncode == 130 and "Traceback" not in err, err
+    assert os.path.getsize(os.path.join(run_dir, "ppo-bipedalwalker.cleanrl_model")) > 0
+    assert "hyperparameters" in text_tags(run_dir)
