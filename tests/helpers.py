@@ -108,3 +108,14 @@ def interrupt_run(name: str, argv: list[str], runs_dir, after_seconds: float = 4
     out, err = process.communicate(timeout=60)
     (run_name,) = os.listdir(runs_dir)
     return process.returncode, out, err, os.path.join(runs_dir, str(run_name))
+
+
+def assert_seed_determines_run(script, make_args, model_key: str) -> None:
+    """Two runs with one seed give identical returns and weights; another seed gives other returns."""
+    import torch
+
+    first, second, other = (script.main(make_args(seed)) for seed in ("3", "3", "4"))
+    assert first["episode_returns"] == second["episode_returns"]
+    for a, b in zip(first[model_key].parameters(), second[model_key].parameters()):
+        assert torch.equal(a, b)
+    assert first["episode_returns"] != other["episode_returns"]

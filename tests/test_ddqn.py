@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_cli_error, event_file, interrupt_run, read_events, run_script,
-                     scalar_tags, text_tags)
+from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_seed_determines_run, event_file, interrupt_run,
+                     read_events, run_script, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -240,13 +240,7 @@ def test_hyperparameter_table_has_a_row_per_field(ddqn, tmp_path):
 
 
 def test_same_seed_same_returns(ddqn, tmp_path):
-    first = ddqn.main(short_args(ddqn, tmp_path, "--seed", "3"))
-    second = ddqn.main(short_args(ddqn, tmp_path, "--seed", "3"))
-    other = ddqn.main(short_args(ddqn, tmp_path, "--seed", "4"))
-    assert first["episode_returns"] == second["episode_returns"]
-    for a, b in zip(first["q_network"].parameters(), second["q_network"].parameters()):
-        assert torch.equal(a, b)
-    assert first["episode_returns"] != other["episode_returns"]
+    assert_seed_determines_run(ddqn, lambda seed: short_args(ddqn, tmp_path, "--seed", seed), "q_network")
 
 
 def test_saved_model_loads_and_evaluates(ddqn, tmp_path):

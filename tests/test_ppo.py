@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import COUNTING_ENV_ID, assert_cli_error, interrupt_run, read_events, scalar_tags, text_tags
+from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_seed_determines_run, interrupt_run, read_events,
+                     scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -215,13 +216,7 @@ def test_beyond_the_report_flags_run(ppo, tmp_path):
 
 
 def test_same_seed_same_returns(ppo, tmp_path):
-    first = ppo.main(short_args(ppo, tmp_path, "--seed", "3"))
-    second = ppo.main(short_args(ppo, tmp_path, "--seed", "3"))
-    other = ppo.main(short_args(ppo, tmp_path, "--seed", "4"))
-    assert first["episode_returns"] == second["episode_returns"]
-    for a, b in zip(first["agent"].parameters(), second["agent"].parameters()):
-        assert torch.equal(a, b)
-    assert first["episode_returns"] != other["episode_returns"]
+    assert_seed_determines_run(ppo, lambda seed: short_args(ppo, tmp_path, "--seed", seed), "agent")
 
 
 def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):

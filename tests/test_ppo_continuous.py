@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import assert_cli_error, interrupt_run, read_events, scalar_tags, text_tags
+from helpers import (assert_cli_error, assert_seed_determines_run, interrupt_run, read_events, scalar_tags,
+                     text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -130,11 +131,7 @@ def test_learned_std_and_the_other_flags_run(ppo_continuous, tmp_path):
 
 
 def test_same_seed_same_returns(ppo_continuous, tmp_path):
-    first = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--seed", "5"))
-    second = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--seed", "5"))
-    other = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--seed", "6"))
-    assert first["episode_returns"] == second["episode_returns"]
-    assert first["episode_returns"] != other["episode_returns"]
+    assert_seed_determines_run(ppo_continuous, lambda seed: pendulum_args(ppo_continuous, tmp_path, "--seed", seed), "agent")
 
 
 def test_ctrl_c_keeps_the_log(tmp_path):
