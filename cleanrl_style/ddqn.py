@@ -4,7 +4,8 @@ Experience replay in a ring buffer, a target network synced every C environment 
 a gradient step every f environment steps, and an epsilon that decays exponentially at
 the end of every episode. By default the target is van Hasselt's Double DQN (the online
 network picks the next action, the target network evaluates it); `--no-double-q` gives
-the max over the target network, as the report's pseudocode writes it.
+the max over the target network, as the report's pseudocode writes it. Acting runs the
+Q-network's forward pass in numpy on views of its weights; the gradient steps run in torch.
 
 Run a preset of the report (no preset means `cartpole`), overriding any field by flag:
 
@@ -62,8 +63,8 @@ class Args:
     """the Gymnasium environment id (discrete actions)"""
     num_envs: int = 1
     """parallel environments (the report used 1)"""
-    vector_mode: Literal["sync", "async"] = "sync"
-    """gymnasium's SyncVectorEnv (one process) or AsyncVectorEnv (one process per env)"""
+    vector_mode: Literal["sync", "async", "native", "envpool"] = "sync"
+    """SyncVectorEnv (one process), AsyncVectorEnv (a process per env), gymnasium's numpy-vectorised env (CartPole), or EnvPool"""
     total_episodes: int = 500
     """training ends after this many episodes (the report's unit) ..."""
     total_timesteps: int = 10_000_000
@@ -201,6 +202,7 @@ def cli(argv: list[str] | None = None) -> Args:
     try:
         check_args(args)
         check_env(args.env_id)
+        check_vector_mode(args)
     except ValueError as error:
         fail(str(error))
     return args
@@ -251,6 +253,22 @@ def check_env(env_id: str) -> None:
         raise ValueError(f"DDQN needs a discrete action space; '{env_id}' has {action_space}")
 
 
+def check_vector_mode(args: Args) -> None:
+    """Raise ValueError where the vector mode cannot run this env or these flags."""
+    if args.vector_mode in ("native", "envpool") and args.capture_video:
+        raise ValueError(f"--capture-video needs --vector-mode sync or async, not {args.vector_mode}")
+    if args.vector_mode == "native" and gym.spec(args.env_id).vector_entry_point is None:
+        raise ValueError(f"gymnasium has no native vector env for '{args.env_id}' (CartPole-v1 has one); "
+                         "use --vector-mode sync, async or envpool")
+    if args.vector_mode == "envpool":
+        try:
+            import envpool
+        except ImportError:
+            raise ValueError('--vector-mode envpool needs EnvPool: pip install -e ".[envpool]"') from None
+        if args.env_id not in envpool.list_all_envs():
+            raise ValueError(f"EnvPool has no '{args.env_id}'; use --vector-mode sync or async")
+
+
 def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool, run_dir: str):
     """A thunk for the vector env: the time limit first, then the video of env 0."""
 
@@ -267,11 +285,45 @@ def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool,
 
 
 def make_vector_env(args: Args, run_dir: str) -> gym.vector.VectorEnv:
+    # Every mode autoresets on the next step: the step after an episode ends only resets that env.
+    if args.vector_mode == "native":
+        return gym.make_vec(args.env_id, num_envs=args.num_envs, vectorization_mode="vector_entry_point",
+                            max_episode_steps=args.max_episode_steps)
+    if args.vector_mode == "envpool":
+        return EnvPoolVectorEnv(args.env_id, args.num_envs, args.seed, args.max_episode_steps)
     thunks = [make_env(args.env_id, i, args.max_episode_steps, args.capture_video, run_dir) for i in range(args.num_envs)]
-    # Both classes default to next-step autoreset: the step after an episode ends only resets that env.
     if args.vector_mode == "async":
         return gym.vector.AsyncVectorEnv(thunks)
     return gym.vector.SyncVectorEnv(thunks)
+
+
+class EnvPoolVectorEnv:
+    """EnvPool's C++ envs, stepped in its own threads, behind the part of gymnasium's VectorEnv
+    that the loop uses. Seeds are fixed when the pool is made; its Box2D observation bounds are
+    wrong ([1.2e-38, 3.4e38]) and are never read here."""
+
+    def __init__(self, env_id: str, num_envs: int, seed: int, max_episode_steps: int):
+        import warnings
+
+        import envpool
+
+        with warnings.catch_warnings():  # its spaces' float64 bounds, cast to float32, warn
+            warnings.simplefilter("ignore", UserWarning)
+            self.pool = envpool.make_gymnasium(env_id, num_envs=num_envs, seed=seed,
+                                               max_episode_steps=max_episode_steps)
+            self.single_observation_space = self.pool.observation_space
+            self.single_action_space = self.pool.action_space
+        self.num_envs = num_envs
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
+        return self.pool.reset()
+
+    def step(self, actions: np.ndarray):
+        return self.pool.step(actions)
+
+    def close(self) -> None:
+        self.pool.close()
 
 
 class QNetwork(nn.Module):
@@ -288,6 +340,28 @@ class QNetwork(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.network(x)
+
+
+class NumpyQNetwork:
+    """The Q-network's forward pass in numpy, for acting: it runs once per vector step on a few
+    observations, where torch's per-op dispatch costs more than the maths. On the CPU the arrays
+    are views of the torch parameters, so every optimizer step shows in them; elsewhere `sync`
+    copies them."""
+
+    def __init__(self, q_network: QNetwork):
+        self.q_network = q_network
+        self.sync()
+
+    def sync(self) -> None:
+        first, norm, _, last = self.q_network.network
+        params = (first.weight, first.bias, norm.weight, norm.bias, last.weight, last.bias)
+        self.w1, self.b1, self.gain, self.shift, self.w2, self.b2 = (p.detach().cpu().numpy() for p in params)
+        self.eps = norm.eps
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        h = obs @ self.w1.T + self.b1
+        h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + self.eps) * self.gain + self.shift
+        return np.maximum(h, 0.0) @ self.w2.T + self.b2
 
 
 class ReplayBuffer:
@@ -350,6 +424,23 @@ def td_target(
     return rewards + gamma * (1.0 - terminations) * next_value
 
 
+def gradient_step(q_network: QNetwork, target_network: QNetwork, optimizer: torch.optim.Optimizer,
+                  batch: tuple[torch.Tensor, ...], gamma: float, double_q: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """One Adam step on the MSE between Q(s, a) and the TD targets of a replay batch
+    (obs, actions, rewards, next obs, terminations); return the loss and the mean Q(s, a)."""
+    b_obs, b_actions, b_rewards, b_next_obs, b_terminations = batch
+    with torch.no_grad():
+        next_q_target = target_network(b_next_obs)
+        next_q_online = q_network(b_next_obs) if double_q else None
+        targets = td_target(b_rewards, b_terminations, next_q_target, gamma, next_q_online)
+    q_taken = q_network(b_obs).gather(1, b_actions.unsqueeze(1)).squeeze(1)
+    loss = F.mse_loss(q_taken, targets)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach(), q_taken.detach().mean()
+
+
 def steps_crossed(before: int, after: int, every: int) -> int:
     """How many multiples of `every` lie in (before, after]: how often an every-k-steps event fires
     when the global step jumps from `before` to `after` (several envs step at once)."""
@@ -409,6 +500,7 @@ def main(args: Args) -> dict:
     """Train; return a summary (run folder, steps, episodes, returns, SPS, interrupted)."""
     check_args(args)
     check_env(args.env_id)
+    check_vector_mode(args)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.runs_dir, run_name)
     writer = SummaryWriter(run_dir)
@@ -435,6 +527,7 @@ def main(args: Args) -> dict:
     target_network = QNetwork(obs_dim, n_actions, args.hidden_size).to(device)
     target_network.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
+    acting_q_network = NumpyQNetwork(q_network)
     rb = ReplayBuffer(args.buffer_size, obs_dim, args.seed)
     explore_rng = np.random.default_rng(args.seed + 1)
 
@@ -459,9 +552,7 @@ def main(args: Args) -> dict:
             if explore.all():
                 actions = envs.action_space.sample()
             else:
-                with torch.inference_mode():
-                    q_values = q_network(torch.from_numpy(obs).to(device))
-                actions = q_values.argmax(dim=1).cpu().numpy()
+                actions = acting_q_network(obs).argmax(axis=1)
                 if explore.any():
                     actions = np.where(explore, envs.action_space.sample(), actions)
 
@@ -497,22 +588,15 @@ def main(args: Args) -> dict:
 
             if global_step >= args.learning_starts and rb.size >= args.batch_size:
                 for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
-                    b_obs, b_actions, b_rewards, b_next_obs, b_terminations = (
-                        t.to(device) for t in rb.sample(args.batch_size)
-                    )
-                    with torch.no_grad():
-                        next_q_target = target_network(b_next_obs)
-                        next_q_online = q_network(b_next_obs) if args.double_q else None
-                        targets = td_target(b_rewards, b_terminations, next_q_target, args.gamma, next_q_online)
-                    q_taken = q_network(b_obs).gather(1, b_actions.unsqueeze(1)).squeeze(1)
-                    loss = F.mse_loss(q_taken, targets)
-                    optimizer.zero_grad()
-                    loss.backward()
-                    optimizer.step()
+                    batch = tuple(t.to(device) for t in rb.sample(args.batch_size))
+                    loss, q_taken = gradient_step(q_network, target_network, optimizer, batch, args.gamma,
+                                                  args.double_q)
                     gradient_steps += 1
+                    if device.type != "cpu":
+                        acting_q_network.sync()
                     if gradient_steps % 100 == 0:
                         writer.add_scalar("losses/td_loss", loss.item(), global_step)
-                        writer.add_scalar("losses/q_values", q_taken.mean().item(), global_step)
+                        writer.add_scalar("losses/q_values", q_taken.item(), global_step)
             if steps_crossed(step_before, global_step, args.target_network_frequency):
                 target_network.load_state_dict(q_network.state_dict())
             if steps_crossed(step_before, global_step, 1000):

@@ -7,7 +7,8 @@ advantages = returns - V(s) with V as it was when acting; then K epochs of one g
 each on the whole batch, loss = -min(r A, clip(r) A) + 0.5 MSE(V, R) - 0.01 entropy, one Adam
 with an actor and a critic learning rate. GAE, advantage normalisation, bootstrapping at cuts,
 gradient clipping, learning-rate annealing, a KL stop and observation normalisation are flags
-beyond the report; the report presets leave them off.
+beyond the report; the report presets leave them off. Acting runs the networks' forward
+pass in numpy on views of the torch weights; the update runs in torch.
 
     python cleanrl_style/ppo.py lunarlander
     python cleanrl_style/ppo.py lunarlander-fast --seed 2
@@ -64,8 +65,8 @@ class Args:
     """environment steps to train for"""
     num_envs: int = 1
     """parallel environments (the report used 1)"""
-    vector_mode: Literal["sync", "async"] = "sync"
-    """gymnasium's SyncVectorEnv (one process) or AsyncVectorEnv (one process per env)"""
+    vector_mode: Literal["sync", "async", "native", "envpool"] = "sync"
+    """SyncVectorEnv (one process), AsyncVectorEnv (a process per env), gymnasium's numpy-vectorised env (CartPole), or EnvPool"""
     max_episode_steps: int = 300
     """time limit of one episode (the report's max_ep_len)"""
     update_timesteps: int = 900
@@ -103,6 +104,8 @@ class Args:
     """stop an update's epochs once the approximate KL exceeds this (beyond the report)"""
     norm_obs: bool = False
     """normalise observations by running statistics, saved with the model (beyond the report)"""
+    norm_reward: bool = False
+    """divide rewards by the running std of the discounted return, clipped to +/-10 (beyond the report)"""
 
 
 def _preset(description: str, **fields) -> tuple[str, Args]:
@@ -143,7 +146,7 @@ PRESETS: dict[str, tuple[str, Args]] = {
         total_timesteps=200_000,
     ),
     "lunarlander-fast": _preset(
-        "beyond the report: 8 envs, GAE, 8 minibatches x 10 epochs, bootstrapped cuts; beats the report setting sooner",
+        "beyond the report: 8 envs, GAE, 8 minibatches x 10 epochs, bootstrapped cuts, normalised rewards",
         exp_name="ppo-lunarlander-fast",
         num_envs=8,
         max_episode_steps=1000,
@@ -154,6 +157,7 @@ PRESETS: dict[str, tuple[str, Args]] = {
         norm_adv=True,
         bootstrap_truncated=True,
         max_grad_norm=0.5,
+        norm_reward=True,
     ),
 }
 DEFAULT_PRESET = "lunarlander"
@@ -176,6 +180,7 @@ def cli(argv: list[str] | None = None) -> Args:
     try:
         check_args(args)
         check_env(args.env_id)
+        check_vector_mode(args)
     except ValueError as error:
         fail(str(error))
     return args
@@ -233,6 +238,22 @@ def check_env(env_id: str) -> None:
         raise ValueError(f"ppo.py needs a discrete action space; '{env_id}' has {action_space} (see ppo_continuous.py)")
 
 
+def check_vector_mode(args: Args) -> None:
+    """Raise ValueError where the vector mode cannot run this env or these flags."""
+    if args.vector_mode in ("native", "envpool") and args.capture_video:
+        raise ValueError(f"--capture-video needs --vector-mode sync or async, not {args.vector_mode}")
+    if args.vector_mode == "native" and gym.spec(args.env_id).vector_entry_point is None:
+        raise ValueError(f"gymnasium has no native vector env for '{args.env_id}' (CartPole-v1 has one); "
+                         "use --vector-mode sync, async or envpool")
+    if args.vector_mode == "envpool":
+        try:
+            import envpool
+        except ImportError:
+            raise ValueError('--vector-mode envpool needs EnvPool: pip install -e ".[envpool]"') from None
+        if args.env_id not in envpool.list_all_envs():
+            raise ValueError(f"EnvPool has no '{args.env_id}'; use --vector-mode sync or async")
+
+
 def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool, run_dir: str):
     """A thunk for the vector env: the time limit first, then the video of env 0."""
 
@@ -249,11 +270,45 @@ def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool,
 
 
 def make_vector_env(args: Args, run_dir: str) -> gym.vector.VectorEnv:
+    # Every mode autoresets on the next step: the step after an episode ends only resets that env.
+    if args.vector_mode == "native":
+        return gym.make_vec(args.env_id, num_envs=args.num_envs, vectorization_mode="vector_entry_point",
+                            max_episode_steps=args.max_episode_steps)
+    if args.vector_mode == "envpool":
+        return EnvPoolVectorEnv(args.env_id, args.num_envs, args.seed, args.max_episode_steps)
     thunks = [make_env(args.env_id, i, args.max_episode_steps, args.capture_video, run_dir) for i in range(args.num_envs)]
-    # Both classes default to next-step autoreset: the step after an episode ends only resets that env.
     if args.vector_mode == "async":
         return gym.vector.AsyncVectorEnv(thunks)
     return gym.vector.SyncVectorEnv(thunks)
+
+
+class EnvPoolVectorEnv:
+    """EnvPool's C++ envs, stepped in its own threads, behind the part of gymnasium's VectorEnv
+    that the loop uses. Seeds are fixed when the pool is made; its Box2D observation bounds are
+    wrong ([1.2e-38, 3.4e38]) and are never read here."""
+
+    def __init__(self, env_id: str, num_envs: int, seed: int, max_episode_steps: int):
+        import warnings
+
+        import envpool
+
+        with warnings.catch_warnings():  # its spaces' float64 bounds, cast to float32, warn
+            warnings.simplefilter("ignore", UserWarning)
+            self.pool = envpool.make_gymnasium(env_id, num_envs=num_envs, seed=seed,
+                                               max_episode_steps=max_episode_steps)
+            self.single_observation_space = self.pool.observation_space
+            self.single_action_space = self.pool.action_space
+        self.num_envs = num_envs
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
+        return self.pool.reset()
+
+    def step(self, actions: np.ndarray):
+        return self.pool.step(actions)
+
+    def close(self) -> None:
+        self.pool.close()
 
 
 def mlp(in_dim: int, out_dim: int, hidden_size: int) -> nn.Sequential:
@@ -275,19 +330,54 @@ class Agent(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
-    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample actions; return them with their log-probabilities and the states' values."""
-        log_probs = torch.log_softmax(self.actor(obs), dim=-1)
-        # inverse-CDF sampling: the same distribution as Categorical.sample, without its overhead
-        u = torch.rand(log_probs.shape[0], 1, device=obs.device)
-        actions = (log_probs.exp().cumsum(-1) < u).sum(-1).clamp_(max=log_probs.shape[-1] - 1)
-        return actions, log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1), self.value(obs)
-
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Log-probabilities of `actions`, the policy's entropy, and the values, with gradients."""
         log_probs = torch.log_softmax(self.actor(obs), dim=-1)
         entropy = -(log_probs.exp() * log_probs).sum(-1)
         return log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1), entropy, self.value(obs)
+
+
+def numpy_layers(network: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(weight, bias) of each Linear layer as numpy arrays; on the CPU they share the torch
+    parameters' memory, so every in-place optimizer step shows in them."""
+    return [(m.weight.detach().cpu().numpy(), m.bias.detach().cpu().numpy()) for m in network if isinstance(m, nn.Linear)]
+
+
+def numpy_mlp(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+    """The forward pass of `mlp` (tanh between layers) in numpy."""
+    for i, (weight, bias) in enumerate(layers):
+        x = x @ weight.T + bias
+        if i < len(layers) - 1:
+            x = np.tanh(x)
+    return x
+
+
+class NumpyPolicy:
+    """The agent's acting in numpy. Acting runs once per vector step on a few observations,
+    where torch's per-op dispatch costs more than the maths (on a 2-core CPU, a step for 8
+    LunarLander observations took 55 us here, 150 us in torch, 300 us with torch.distributions).
+    Call `sync` after each update (free on the CPU, where the arrays are views; a copy on CUDA)."""
+
+    def __init__(self, agent: Agent, seed: int | np.random.SeedSequence):
+        self.agent = agent
+        self.rng = np.random.default_rng(seed)
+        self.sync()
+
+    def sync(self) -> None:
+        self.actor, self.critic = numpy_layers(self.agent.actor), numpy_layers(self.agent.critic)
+
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sample actions; return them with their log-probabilities and the states' values."""
+        logits = numpy_mlp(self.actor, obs)
+        logits = logits - logits.max(-1, keepdims=True)
+        log_probs = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+        # inverse-CDF sampling: the first action whose cumulative probability exceeds u
+        u = self.rng.random((len(obs), 1), dtype=np.float32)
+        actions = np.minimum((np.exp(log_probs).cumsum(-1) < u).sum(-1), log_probs.shape[-1] - 1)
+        return actions, log_probs[np.arange(len(obs)), actions], self.value(obs)
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        return numpy_mlp(self.critic, obs)[:, 0]
 
 
 class RunningMeanStd:
@@ -307,6 +397,25 @@ class RunningMeanStd:
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         return np.clip((obs - self.mean) / np.sqrt(self.var + 1e-8), -10.0, 10.0).astype(np.float32)
+
+
+class RewardScaler:
+    """Divides each reward by the running std of the envs' discounted returns, as gymnasium's
+    NormalizeReward does, so that the critic's targets stay near unit scale whatever the env
+    pays (BipedalWalker's -100 at a fall would otherwise dominate every value loss)."""
+
+    def __init__(self, num_envs: int, gamma: float):
+        self.return_rms = RunningMeanStd(())
+        self.discounted = np.zeros(num_envs)
+        self.gamma = gamma
+
+    def scale(self, rewards: np.ndarray, real: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        """Scaled rewards of one vector step; `real` is False on autoreset steps, which are skipped."""
+        self.discounted = np.where(real, self.gamma * self.discounted + rewards, self.discounted)
+        if real.any():
+            self.return_rms.update(self.discounted[real])
+        self.discounted[dones] = 0.0
+        return np.clip(rewards / np.sqrt(self.return_rms.var + 1e-8), -10.0, 10.0)
 
 
 def cut_value_weights(terminations: np.ndarray, truncations: np.ndarray, bootstrap_truncated: bool) -> np.ndarray:
@@ -374,6 +483,41 @@ def clipped_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef
     return -torch.min(unclipped, clipped).mean()
 
 
+def update_agent(agent: Agent, optimizer: torch.optim.Optimizer, batch: tuple[torch.Tensor, ...], args: Args,
+                 minibatch_rng: np.random.Generator) -> dict[str, float]:
+    """K epochs over the batch (obs, actions, old log-probs, advantages, returns), each in
+    `num_minibatches` gradient steps of the clipped loss; return the last step's statistics."""
+    b_obs, b_actions, b_logprobs, b_advantages, b_returns = batch
+    batch_size = len(b_obs)
+    clipfracs = []
+    for epoch in range(args.update_epochs):
+        order = minibatch_rng.permutation(batch_size) if args.num_minibatches > 1 else np.arange(batch_size)
+        for mb in np.array_split(order, args.num_minibatches):
+            new_logprobs, entropy, new_values = agent.evaluate(b_obs[mb], b_actions[mb])
+            log_ratio = new_logprobs - b_logprobs[mb]
+            ratio = log_ratio.exp()
+            with torch.no_grad():
+                approx_kl = ((ratio - 1) - log_ratio).mean()
+                clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean())
+            mb_advantages = b_advantages[mb]
+            if args.norm_adv:
+                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+            policy_loss = clipped_policy_loss(ratio, mb_advantages, args.clip_coef)
+            value_loss = ((new_values - b_returns[mb]) ** 2).mean()
+            entropy_loss = entropy.mean()
+            loss = policy_loss + args.vf_coef * value_loss - args.ent_coef * entropy_loss
+            optimizer.zero_grad()
+            loss.backward()
+            if args.max_grad_norm is not None:
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            optimizer.step()
+        if args.target_kl is not None and approx_kl.item() > args.target_kl:
+            break
+    # one host sync per update, not one per minibatch
+    return {"policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy_loss.item(),
+            "approx_kl": approx_kl.item(), "clipfrac": torch.stack(clipfracs).mean().item()}
+
+
 def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:
     """1 - Var(target - predicted) / Var(target): 1 is perfect, 0 no better than the mean."""
     target_var = np.var(target)
@@ -429,6 +573,7 @@ def main(args: Args) -> dict:
     """Train; return a summary (run folder, steps, episodes, returns, SPS, interrupted)."""
     check_args(args)
     check_env(args.env_id)
+    check_vector_mode(args)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.runs_dir, run_name)
     writer = SummaryWriter(run_dir)
@@ -457,7 +602,10 @@ def main(args: Args) -> dict:
     ])
     initial_lrs = [args.actor_learning_rate, args.critic_learning_rate]
     obs_rms = RunningMeanStd((obs_dim,)) if args.norm_obs else None
-    minibatch_rng = np.random.default_rng(args.seed)
+    reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
+    acting_seed, minibatch_seed = np.random.SeedSequence(args.seed).spawn(2)
+    policy = NumpyPolicy(agent, acting_seed)
+    minibatch_rng = np.random.default_rng(minibatch_seed)
 
     # Rollout storage, preallocated: [steps, envs]. `real` is False on autoreset steps, which
     # gymnasium spends resetting an env whose episode ended: no transition, left out of the loss.
@@ -496,23 +644,19 @@ def main(args: Args) -> dict:
             for step in range(num_steps):
                 obs_buf[step] = obs
                 real_buf[step] = ~autoreset
-                with torch.inference_mode():
-                    actions, logprobs, values = agent.act(torch.from_numpy(obs).to(device))
-                actions = actions.cpu().numpy()
+                actions, logprobs_buf[step], values_buf[step] = policy.act(obs)
                 actions_buf[step] = actions
-                logprobs_buf[step] = logprobs.cpu().numpy()
-                values_buf[step] = values.cpu().numpy()
 
                 raw_obs, rewards, terminations, truncations, _ = envs.step(actions)
                 real = ~autoreset
-                rewards_buf[step] = rewards
+                dones = terminations | truncations
+                rewards_buf[step] = rewards if reward_scaler is None else reward_scaler.scale(rewards, real, dones)
                 terminations_buf[step] = terminations
                 truncations_buf[step] = truncations
                 global_step += int(real.sum())
                 episode_returns += np.where(real, rewards, 0.0)
                 episode_lengths += real
 
-                dones = terminations | truncations
                 if dones.any():
                     for i in np.flatnonzero(dones):
                         ret, length = float(episode_returns[i]), int(episode_lengths[i])
@@ -531,8 +675,7 @@ def main(args: Args) -> dict:
             # V(s_{t+1}) for every stored step: the next row's value, and after the last row the
             # value of the observation the rollout stops at. On a step that ended an episode the
             # next row is the autoreset step, whose observation is the episode's final one.
-            with torch.inference_mode():
-                last_values = agent.value(torch.from_numpy(obs).to(device)).cpu().numpy()
+            last_values = policy.value(obs)
             next_values = np.concatenate([values_buf[1:], last_values[None]], axis=0)
             truncations_cut = truncations_buf.copy()
             truncations_cut[-1] |= ~terminations_buf[-1]  # the rollout's end cuts every episode still running
@@ -547,47 +690,17 @@ def main(args: Args) -> dict:
                                             args.gamma, args.gae_lambda, args.bootstrap_truncated)
                 returns = advantages + values_buf
 
-            b_obs = torch.from_numpy(obs_buf[real_buf]).to(device)
-            b_actions = torch.from_numpy(actions_buf[real_buf]).to(device)
-            b_logprobs = torch.from_numpy(logprobs_buf[real_buf]).to(device)
-            b_advantages = torch.from_numpy(advantages[real_buf].astype(np.float32)).to(device)
-            b_returns = torch.from_numpy(returns[real_buf].astype(np.float32)).to(device)
-            batch_size = len(b_obs)
-
-            clipfracs, approx_kl = [], torch.tensor(0.0)
-            for epoch in range(args.update_epochs):
-                order = minibatch_rng.permutation(batch_size) if args.num_minibatches > 1 else np.arange(batch_size)
-                for mb in np.array_split(order, args.num_minibatches):
-                    new_logprobs, entropy, new_values = agent.evaluate(b_obs[mb], b_actions[mb])
-                    log_ratio = new_logprobs - b_logprobs[mb]
-                    ratio = log_ratio.exp()
-                    with torch.no_grad():
-                        approx_kl = ((ratio - 1) - log_ratio).mean()
-                        clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
-                    mb_advantages = b_advantages[mb]
-                    if args.norm_adv:
-                        mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
-                    policy_loss = clipped_policy_loss(ratio, mb_advantages, args.clip_coef)
-                    value_loss = ((new_values - b_returns[mb]) ** 2).mean()
-                    entropy_loss = entropy.mean()
-                    loss = policy_loss + args.vf_coef * value_loss - args.ent_coef * entropy_loss
-                    optimizer.zero_grad()
-                    loss.backward()
-                    if args.max_grad_norm is not None:
-                        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                    optimizer.step()
-                if args.target_kl is not None and approx_kl.item() > args.target_kl:
-                    break
+            batch = tuple(torch.from_numpy(x[real_buf]).to(device) for x in
+                          (obs_buf, actions_buf, logprobs_buf, advantages.astype(np.float32), returns.astype(np.float32)))
+            stats = update_agent(agent, optimizer, batch, args, minibatch_rng)
             updates += 1
+            policy.sync()
 
             sps = int(global_step / (time.perf_counter() - start_time))
             writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
-            writer.add_scalar("losses/policy_loss", policy_loss.item(), global_step)
-            writer.add_scalar("losses/value_loss", value_loss.item(), global_step)
-            writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
-            writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-            writer.add_scalar("losses/clipfrac", float(np.mean(clipfracs)), global_step)
+            for name, value in stats.items():
+                writer.add_scalar(f"losses/{name}", value, global_step)
             writer.add_scalar("losses/explained_variance",
                               explained_variance(values_buf[real_buf], returns[real_buf]), global_step)
             progress.update(global_step, float(np.mean(recent_returns)) if recent_returns else 0.0, sps)

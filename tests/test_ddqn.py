@@ -80,6 +80,33 @@ def test_targets_on_a_hand_built_batch(ddqn):
     torch.testing.assert_close(vanilla, torch.tensor([1.0 + 0.5 * 20.0, 2.0, 3.0 + 0.5 * 4.0]))
 
 
+def test_numpy_q_network_matches_torch_and_follows_the_optimizer(ddqn):
+    torch.manual_seed(0)
+    q_network = ddqn.QNetwork(4, 3, 16)
+    acting = ddqn.NumpyQNetwork(q_network)
+    obs = np.random.default_rng(0).normal(size=(32, 4)).astype(np.float32)
+    np.testing.assert_allclose(acting(obs), q_network(torch.from_numpy(obs)).detach().numpy(), rtol=1e-5, atol=1e-6)
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=0.1)
+    q_network(torch.from_numpy(obs)).sum().backward()
+    optimizer.step()  # in place: the numpy views see it without a sync
+    np.testing.assert_allclose(acting(obs), q_network(torch.from_numpy(obs)).detach().numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_gradient_step_descends_the_td_loss(ddqn):
+    torch.manual_seed(0)
+    q_network, target_network = ddqn.QNetwork(4, 2, 16), ddqn.QNetwork(4, 2, 16)
+    optimizer = torch.optim.SGD(q_network.parameters(), lr=0.01)
+    batch = (torch.randn(8, 4), torch.randint(0, 2, (8,)), torch.randn(8), torch.randn(8, 4), torch.zeros(8))
+    with torch.no_grad():
+        targets = ddqn.td_target(batch[2], batch[4], target_network(batch[3]), 0.9, q_network(batch[3]))
+        q_taken = q_network(batch[0]).gather(1, batch[1].unsqueeze(1)).squeeze(1)
+    loss, q_mean = ddqn.gradient_step(q_network, target_network, optimizer, batch, 0.9, double_q=True)
+    torch.testing.assert_close(loss, torch.mean((q_taken - targets) ** 2))
+    torch.testing.assert_close(q_mean, q_taken.mean())
+    again, _ = ddqn.gradient_step(q_network, target_network, optimizer, batch, 0.9, double_q=True)
+    assert again < loss  # a small step against the gradient lowers the same batch's loss
+
+
 def test_steps_crossed_counts_every_multiple_in_a_jump(ddqn):
     assert ddqn.steps_crossed(0, 4, 4) == 1
     assert ddqn.steps_crossed(3, 4, 4) == 1
@@ -182,6 +209,9 @@ def test_help_lists_every_preset_with_its_description(ddqn, capsys):
 
 BAD_INPUTS = [
     (["no-such-preset"], "unknown preset 'no-such-preset'"),
+    (["lunarlander", "--vector-mode", "native"], "gymnasium has no native vector env for 'LunarLander-v3'"),
+    (["--vector-mode", "native", "--capture-video"], "--capture-video needs --vector-mode sync or async"),
+    (["--env-id", COUNTING_ENV_ID, "--vector-mode", "envpool"], f"EnvPool has no '{COUNTING_ENV_ID}'"),
     (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
     (["--env-id", "Pendulum-v1"], "discrete action space"),
     (["--buffer-size", "0"], "--buffer-size must be at least 1"),
@@ -216,7 +246,7 @@ def test_bad_input_from_the_shell_gives_no_traceback(tmp_path):
 # --- TensorBoard, seeding, model, video, interruption -----------------------------------------
 
 
-@pytest.mark.parametrize("vector_mode", ["sync", "async"])
+@pytest.mark.parametrize("vector_mode", ["sync", "async", "native", "envpool"])
 def test_short_run_writes_every_tag(ddqn, tmp_path, vector_mode):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--num-envs", "2", "--vector-mode", vector_mode))
     assert summary["global_step"] >= 1200 and summary["gradient_steps"] >= 250

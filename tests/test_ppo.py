@@ -106,6 +106,43 @@ def test_explained_variance(ppo):
     assert ppo.explained_variance(np.full(3, 2.0), np.array([1.0, 2.0, 3.0])) == 0.0
 
 
+def test_numpy_policy_matches_the_torch_agent(ppo):
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 4, 8)
+    policy = ppo.NumpyPolicy(agent, seed=0)
+    obs = np.random.default_rng(1).normal(size=(64, 3)).astype(np.float32)
+    actions, logprobs, values = policy.act(obs)
+    torch_logprobs, _, torch_values = agent.evaluate(torch.from_numpy(obs), torch.from_numpy(actions))
+    np.testing.assert_allclose(logprobs, torch_logprobs.detach().numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(values, torch_values.detach().numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_numpy_policy_samples_by_inverse_cdf(ppo):
+    agent = ppo.Agent(1, 3, 4)
+    with torch.no_grad():  # logits log([0.2, 0.5, 0.3]) whatever the observation
+        agent.actor[-1].weight.zero_()
+        agent.actor[-1].bias.copy_(torch.log(torch.tensor([0.2, 0.5, 0.3])))
+    policy = ppo.NumpyPolicy(agent, seed=0)
+    u = np.random.default_rng(0).random((1000, 1), dtype=np.float32)
+    expected = np.where(u[:, 0] < 0.2, 0, np.where(u[:, 0] < 0.7, 1, 2))
+    actions, logprobs, _ = policy.act(np.zeros((1000, 1), dtype=np.float32))
+    np.testing.assert_array_equal(actions, expected)
+    np.testing.assert_allclose(logprobs, np.log([0.2, 0.5, 0.3])[expected], rtol=1e-5)
+
+
+def test_numpy_policy_follows_the_optimizer_without_a_copy(ppo):
+    agent = ppo.Agent(3, 2, 8)
+    policy = ppo.NumpyPolicy(agent, seed=0)
+    obs = np.ones((1, 3), dtype=np.float32)
+    before = policy.value(obs).copy()
+    optimizer = torch.optim.Adam(agent.parameters(), lr=0.1)
+    agent.value(torch.from_numpy(obs)).sum().backward()
+    optimizer.step()
+    after = policy.value(obs)
+    assert after[0] != before[0]
+    np.testing.assert_allclose(after, agent.value(torch.from_numpy(obs)).detach().numpy(), rtol=1e-5)
+
+
 def test_running_mean_std_matches_numpy(ppo):
     rng = np.random.default_rng(1)
     data = rng.normal(3.0, 2.0, size=(300, 2))
@@ -135,7 +172,7 @@ LUNARLANDER = dict(env_id="LunarLander-v3", update_epochs=30, update_timesteps=9
                    total_timesteps=1_000_000, clip_coef=0.2, gamma=0.99, actor_learning_rate=3e-4,
                    critic_learning_rate=1e-3, num_envs=1, num_minibatches=1, ent_coef=0.01, vf_coef=0.5,
                    hidden_size=64, gae_lambda=None, norm_adv=False, bootstrap_truncated=False, max_grad_norm=None,
-                   anneal_lr=False, target_kl=None, norm_obs=False)
+                   anneal_lr=False, target_kl=None, norm_obs=False, norm_reward=False)
 REPORT_PRESETS = {
     "lunarlander": LUNARLANDER,
     "lunarlander-epochs-5": {**LUNARLANDER, "update_epochs": 5},
@@ -168,6 +205,8 @@ def test_no_preset_means_lunarlander_and_flags_override(ppo):
 
 BAD_INPUTS = [
     (["no-such-preset"], "unknown preset 'no-such-preset'"),
+    (["--vector-mode", "native"], "gymnasium has no native vector env for 'LunarLander-v3'"),
+    (["--env-id", COUNTING_ENV_ID, "--vector-mode", "envpool"], f"EnvPool has no '{COUNTING_ENV_ID}'"),
     (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
     (["--env-id", "Pendulum-v1"], "needs a discrete action space"),
     (["--num-envs", "0"], "--num-envs must be at least 1"),
@@ -195,7 +234,7 @@ def short_args(ppo, tmp_path, *flags):
                     *flags])
 
 
-@pytest.mark.parametrize("vector_mode", ["sync", "async"])
+@pytest.mark.parametrize("vector_mode", ["sync", "async", "native", "envpool"])
 def test_short_run_writes_every_tag(ppo, tmp_path, vector_mode):
     summary = ppo.main(short_args(ppo, tmp_path, "--num-envs", "2", "--vector-mode", vector_mode))
     assert summary["updates"] == 2 and summary["global_step"] >= 1700
@@ -208,7 +247,7 @@ def test_short_run_writes_every_tag(ppo, tmp_path, vector_mode):
 def test_beyond_the_report_flags_run(ppo, tmp_path):
     summary = ppo.main(short_args(ppo, tmp_path, "--gae-lambda", "0.95", "--norm-adv", "--bootstrap-truncated",
                                   "--max-grad-norm", "0.5", "--anneal-lr", "--target-kl", "0.01", "--norm-obs",
-                                  "--num-minibatches", "4", "--save-model", "--eval-episodes", "2"))
+                                  "--norm-reward", "--num-minibatches", "4", "--save-model", "--eval-episodes", "2"))
     lrs = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/actor_learning_rate")]
     assert lrs == pytest.approx([3e-4, 1.5e-4])  # annealed linearly over the 2 updates
     saved = torch.load(summary["model_path"], weights_only=False)
@@ -231,8 +270,9 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
 
 def test_cartpole_learns(ppo, tmp_path):
     # Random play averages about 22. The `cartpole` preset (the report's LunarLander setting on
-    # CartPole) reached a last-100 mean of 488 at its 200k steps with seed 1; at the 100k steps
-    # run here, seeds 1, 2, 3 gave 419, 382 and 462. A bar of 250 is 11x random play and far
-    # enough below 419 that another platform's floating point still passes unless learning broke.
+    # CartPole) reached, at the 100k steps run here, a last-100 mean of 423, 424 and 342 with
+    # seeds 1, 2, 3 (benchmarks/results/ppo_cartpole_100k.md). A bar of 250 is 11x random play
+    # and far enough below 423 that another platform's floating point still passes unless
+    # learning broke.
     summary = ppo.main(ppo.cli(["cartpole", "--seed", "1", "--total-timesteps", "100000", "--runs-dir", str(tmp_path)]))
     assert summary["mean_recent_return"] >= 250

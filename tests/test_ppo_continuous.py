@@ -33,12 +33,55 @@ def test_gaussian_log_prob_and_entropy_match_torch(ppo_continuous):
     torch.testing.assert_close(entropy, reference.entropy().sum(-1))
 
 
+@pytest.mark.parametrize("learn_std", [False, True])
+def test_numpy_policy_matches_the_torch_agent(ppo_continuous, learn_std):
+    torch.manual_seed(0)
+    agent = ppo_continuous.Agent(3, 2, 8, learn_std=learn_std, action_std_init=0.5)
+    policy = ppo_continuous.NumpyPolicy(agent, seed=0)
+    obs = np.random.default_rng(1).normal(size=(4000, 3)).astype(np.float32)
+    actions, logprobs, values = policy.act(obs, 0.3)
+    torch_logprobs, _, torch_values = agent.evaluate(torch.from_numpy(obs), torch.from_numpy(actions), 0.3)
+    np.testing.assert_allclose(logprobs, torch_logprobs.detach().numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(values, torch_values.detach().numpy(), rtol=1e-5, atol=1e-6)
+    noise = (actions - agent.actor(torch.from_numpy(obs)).detach().numpy()) / (0.5 if learn_std else 0.3)
+    assert abs(noise.mean()) < 0.05 and abs(noise.std() - 1) < 0.05  # 8000 draws: 4 standard errors
+
+
 def test_learned_std_starts_at_its_init_and_gets_gradients(ppo_continuous):
     agent = ppo_continuous.Agent(3, 2, 8, learn_std=True, action_std_init=0.5)
     torch.testing.assert_close(agent.std(0.123), torch.full((2,), 0.5))
     logprobs, entropy, _ = agent.evaluate(torch.randn(4, 3), torch.randn(4, 2), 0.123)
     (logprobs.sum() + entropy.sum()).backward()
     assert agent.log_std.grad is not None and agent.log_std.grad.abs().sum() > 0
+
+
+def test_reward_scaler_divides_by_the_std_of_discounted_returns(ppo_continuous):
+    scaler = ppo_continuous.RewardScaler(num_envs=1, gamma=0.5)
+    real, running = np.array([True]), np.array([False])
+    scaled = [scaler.scale(np.array([1.0]), real, running)[0] for _ in range(3)]
+    # discounted returns so far: 1, 1.5, 1.75; the running variance weighs its prior by 1e-4 only
+    assert scaled[2] == pytest.approx(1.0 / np.std([1.0, 1.5, 1.75]), rel=1e-3)
+    scaler.scale(np.array([5.0]), np.array([False]), running)  # an autoreset step changes nothing
+    assert scaler.discounted[0] == 1.75 and scaler.return_rms.count == pytest.approx(3 + 1e-4)
+    scaler.scale(np.array([1.0]), real, np.array([True]))  # an episode's end restarts its return
+    assert scaler.discounted[0] == 0.0
+
+
+def test_reward_scaler_clips_to_ten(ppo_continuous):
+    scaler = ppo_continuous.RewardScaler(num_envs=2, gamma=0.99)
+    both = np.array([True, True])
+    for _ in range(5000):  # enough history that one large reward cannot move the std much
+        scaler.scale(np.array([0.01, -0.01]), both, np.array([False, False]))
+    assert list(scaler.scale(np.array([-100.0, 100.0]), both, np.array([False, False]))) == [-10.0, 10.0]
+
+
+def test_reward_scaler_agrees_with_ppo(ppo, ppo_continuous):
+    rng = np.random.default_rng(0)
+    scalers = ppo.RewardScaler(3, 0.9), ppo_continuous.RewardScaler(3, 0.9)
+    for _ in range(20):
+        rewards, real, dones = rng.normal(size=3), rng.random(3) < 0.9, rng.random(3) < 0.1
+        first, second = (scaler.scale(rewards, real, dones) for scaler in scalers)
+        np.testing.assert_array_equal(first, second)
 
 
 def test_returns_functions_agree_with_ppo(ppo, ppo_continuous):
@@ -59,7 +102,7 @@ BIPEDALWALKER = dict(env_id="BipedalWalker-v3", update_epochs=80, update_timeste
                      action_std_decay_freq=250_000, clip_coef=0.2, gamma=0.99, actor_learning_rate=3e-4,
                      critic_learning_rate=1e-3, num_envs=1, num_minibatches=1, ent_coef=0.01, vf_coef=0.5,
                      hidden_size=64, gae_lambda=None, norm_adv=False, bootstrap_truncated=False, max_grad_norm=None,
-                     anneal_lr=False, target_kl=None, norm_obs=False, learn_std=False)
+                     anneal_lr=False, target_kl=None, norm_obs=False, norm_reward=False, learn_std=False)
 REPORT_PRESETS = {
     "bipedalwalker": BIPEDALWALKER,
     "bipedalwalker-epochs-10": {**BIPEDALWALKER, "update_epochs": 10},
@@ -85,6 +128,7 @@ def test_every_preset_is_known_and_valid(ppo_continuous):
 
 BAD_INPUTS = [
     (["no-such-preset"], "unknown preset 'no-such-preset'"),
+    (["--vector-mode", "native"], "gymnasium has no native vector env for 'BipedalWalker-v3'"),
     (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
     (["--env-id", "CartPole-v1"], "needs a continuous (Box) action space"),
     (["--action-std-min", "0.7"], "--action-std-min (0.7) <= --action-std-init (0.6)"),
@@ -120,9 +164,18 @@ def test_short_run_writes_every_tag(ppo_continuous, tmp_path, vector_mode):
     assert stds == pytest.approx([0.6, 0.55])  # the std at the end of each rollout
 
 
+def test_envpool_bipedalwalker_run(ppo_continuous, tmp_path):
+    summary = ppo_continuous.main(ppo_continuous.cli(
+        ["bipedalwalker-fast", "--vector-mode", "envpool", "--num-envs", "2", "--update-timesteps", "512",
+         "--num-minibatches", "4", "--total-timesteps", "1024", "--runs-dir", str(tmp_path)]))
+    assert summary["updates"] >= 2 and summary["global_step"] >= 1024  # a fall's autoreset step is no step
+    assert TAGS - {"charts/episodic_return", "charts/episodic_length"} <= scalar_tags(summary["run_dir"])
+
+
 def test_learned_std_and_the_other_flags_run(ppo_continuous, tmp_path):
     summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--learn-std", "--gae-lambda", "0.95",
-                                                "--norm-adv", "--bootstrap-truncated", "--norm-obs", "--anneal-lr",
+                                                "--norm-adv", "--bootstrap-truncated", "--norm-obs", "--norm-reward",
+                                                "--anneal-lr",
                                                 "--max-grad-norm", "0.5", "--num-minibatches", "4", "--save-model",
                                                 "--eval-episodes", "1"))
     saved = torch.load(summary["model_path"], weights_only=False)
