@@ -9,7 +9,7 @@ last 100 episodes, mean +/- std over seeds), wall seconds, SPS, and the wall sec
 
 from __future__ import annotations
 
-import dataclasses
+import shlex
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,8 +32,8 @@ class Config:
     """where the runs' TensorBoard folders go"""
     output: str | None = None
     """also write the table to this Markdown file"""
-    overrides: list[str] = field(default_factory=list)
-    """extra flags for every run, e.g. --overrides --total-episodes 200"""
+    overrides: str = ""
+    """extra flags for every run, as one string after '=': --overrides='--gamma 0.999 --num-envs 16'"""
 
 
 def mean_std(values: list[float]) -> str:
@@ -47,7 +47,7 @@ def main(config: Config) -> str:
     for preset in config.presets:
         finals, seconds, sps, reach, steps = [], [], [], [], []
         for seed in config.seeds:
-            args = script.cli([preset, "--seed", str(seed), "--runs-dir", config.runs_dir, *config.overrides])
+            args = script.cli([preset, "--seed", str(seed), "--runs-dir", config.runs_dir, *shlex.split(config.overrides)])
             summary = script.main(args)
             finals.append(summary["mean_recent_return"])
             seconds.append(summary["seconds"])
