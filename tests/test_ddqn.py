@@ -305,9 +305,10 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
 
 def test_cartpole_preset_learns(ddqn, tmp_path):
     # Random play averages about 22 on CartPole. Over seeds 1-5 the full preset (500 episodes)
-    # ended with a last-100 mean of 357, 500, 421, 444 and 500; seed 1, the lowest, is run here.
-    # The bar of 200 is 9x random play and far enough below 357 that a platform whose floating
-    # point takes this seed down another trajectory still passes unless learning is broken.
+    # ended with a last-100 mean of 276, 458, 434, 413 and 492 (benchmarks/results/
+    # ddqn_cartpole.md); seed 1, the lowest, is run here. The bar of 200 is 9x random play and
+    # below every seed, so a platform whose floating point takes this seed down another
+    # trajectory still passes unless learning is broken.
     summary = ddqn.main(ddqn.cli(["cartpole", "--seed", "1", "--runs-dir", str(tmp_path)]))
     assert summary["episodes"] == 500
     assert summary["mean_recent_return"] >= 200
