@@ -99,7 +99,6 @@ class TimedVectorEnv:
         self.envs, self.clock, self.start, self.stop = envs, clock, start, stop
         self.calls = 0
         self.window_start = self.window_end = None
-        self.step_seconds = 0.0
 
     def __getattr__(self, name):
         return getattr(self.envs, name)
@@ -152,8 +151,6 @@ def measure_ceiling(script, args, steps: int) -> float:
     envs = script.make_vector_env(args, tempfile.gettempdir())
     envs.action_space.seed(args.seed)
     actions = [envs.action_space.sample() for _ in range(64)]
-    if hasattr(envs.single_action_space, "low"):
-        actions = [a.astype(np.float32) for a in actions]
     envs.reset(seed=args.seed)
     for i in range(50):  # warm-up
         envs.step(actions[i % 64])
