@@ -19,6 +19,7 @@ Logs go to runs/{env_id}__{exp_name}__{seed}__{unix_time}/ for TensorBoard.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import random
 import sys
@@ -496,6 +497,18 @@ def evaluate(q_network: QNetwork, args: Args, device: torch.device) -> np.ndarra
     return np.array(returns)
 
 
+def mark_completed(run_dir: str, summary: dict) -> None:
+    """Write the summary's plain values to `completed.json`, atomically and last: a sweep
+    (benchmarks/reproduce.py) skips a run folder that has it and re-runs one that does not."""
+    fields = {key: value for key, value in summary.items() if isinstance(value, (bool, int, float, str))}
+    if summary.get("eval_returns") is not None:
+        fields["eval_returns"] = [float(x) for x in summary["eval_returns"]]
+    partial = os.path.join(run_dir, "completed.json.partial")
+    with open(partial, "w") as f:
+        json.dump(fields, f, indent=1)
+    os.replace(partial, os.path.join(run_dir, "completed.json"))
+
+
 def main(args: Args) -> dict:
     """Train; return a summary (run folder, steps, episodes, returns, SPS, interrupted)."""
     check_args(args)
@@ -627,7 +640,7 @@ def main(args: Args) -> dict:
         print(f"eval: mean return {eval_returns.mean():.1f} +/- {eval_returns.std():.1f} over {len(eval_returns)} greedy episodes")
     writer.close()
 
-    return {
+    summary = {
         "run_dir": run_dir,
         "global_step": global_step,
         "gradient_steps": gradient_steps,
@@ -643,6 +656,9 @@ def main(args: Args) -> dict:
         "replay_buffer": rb,
         "eval_returns": eval_returns,
     }
+    if not interrupted:
+        mark_completed(run_dir, summary)
+    return summary
 
 
 if __name__ == "__main__":

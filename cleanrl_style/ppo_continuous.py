@@ -22,6 +22,7 @@ Logs go to runs/{env_id}__{exp_name}__{seed}__{unix_time}/ for TensorBoard.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import random
 import sys
@@ -604,6 +605,18 @@ def evaluate_policy(agent: Agent, obs_rms: RunningMeanStd | None, args: Args, de
     return np.array(returns)
 
 
+def mark_completed(run_dir: str, summary: dict) -> None:
+    """Write the summary's plain values to `completed.json`, atomically and last: a sweep
+    (benchmarks/reproduce.py) skips a run folder that has it and re-runs one that does not."""
+    fields = {key: value for key, value in summary.items() if isinstance(value, (bool, int, float, str))}
+    if summary.get("eval_returns") is not None:
+        fields["eval_returns"] = [float(x) for x in summary["eval_returns"]]
+    partial = os.path.join(run_dir, "completed.json.partial")
+    with open(partial, "w") as f:
+        json.dump(fields, f, indent=1)
+    os.replace(partial, os.path.join(run_dir, "completed.json"))
+
+
 def main(args: Args) -> dict:
     """Train; return a summary (run folder, steps, episodes, returns, SPS, interrupted)."""
     check_args(args)
@@ -771,7 +784,7 @@ def main(args: Args) -> dict:
         print(f"eval: mean return {eval_returns.mean():.1f} +/- {eval_returns.std():.1f} over {len(eval_returns)} greedy episodes")
     writer.close()
 
-    return {
+    summary = {
         "run_dir": run_dir,
         "global_step": global_step,
         "updates": updates,
@@ -786,6 +799,9 @@ def main(args: Args) -> dict:
         "agent": agent,
         "eval_returns": eval_returns,
     }
+    if not interrupted:
+        mark_completed(run_dir, summary)
+    return summary
 
 
 if __name__ == "__main__":

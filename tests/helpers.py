@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import glob
+import json
 import os
 import subprocess
 import sys
@@ -108,6 +109,16 @@ def interrupt_run(name: str, argv: list[str], runs_dir, after_seconds: float = 4
     out, err = process.communicate(timeout=60)
     (run_name,) = os.listdir(runs_dir)
     return process.returncode, out, err, os.path.join(runs_dir, str(run_name))
+
+
+def assert_marked_completed(summary: dict) -> None:
+    """A finished run's completed.json holds its summary's plain values (a sweep skips such runs)."""
+    with open(os.path.join(summary["run_dir"], "completed.json")) as f:
+        marked = json.load(f)
+    for key in ("run_dir", "global_step", "episodes", "sps"):
+        assert marked[key] == summary[key], key
+    assert marked["interrupted"] is False
+    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json.partial"))
 
 
 def assert_seed_determines_run(script, make_args, model_key: str) -> None:

@@ -2,14 +2,15 @@
 environment, the CLI, the TensorBoard file, interruption and one learning run."""
 
 import dataclasses
+import json
 import os
 
 import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_seed_determines_run, event_file, interrupt_run,
-                     read_events, run_script, scalar_tags, text_tags)
+from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_marked_completed, assert_seed_determines_run,
+                     event_file, interrupt_run, read_events, run_script, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -259,6 +260,7 @@ def test_short_run_writes_every_tag(ddqn, tmp_path, vector_mode):
     assert by_episode == list(range(1, summary["episodes"] + 1))
     returns = [event.value for event in events.Scalars("charts/episodic_return")]
     assert returns == pytest.approx(summary["episode_returns"])
+    assert_marked_completed(summary)
 
 
 def test_hyperparameter_table_has_a_row_per_field(ddqn, tmp_path):
@@ -281,6 +283,8 @@ def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
     torch.testing.assert_close(loaded(x), summary["q_network"](x))
     assert len(summary["eval_returns"]) == 3
     assert len(read_events(summary["run_dir"]).Scalars("eval/episodic_return")) == 3
+    with open(os.path.join(summary["run_dir"], "completed.json")) as f:
+        assert json.load(f)["eval_returns"] == pytest.approx(list(summary["eval_returns"]))
 
 
 def test_capture_video_writes_the_first_envs_episodes(ddqn, tmp_path):
@@ -298,6 +302,7 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     assert {"charts/episodic_return", "charts/SPS"} <= scalar_tags(run_dir)
     assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole.cleanrl_model"))
     assert f"run folder: {run_dir}" in out
+    assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
 
 
 # --- learning -----------------------------------------------------------------------------------

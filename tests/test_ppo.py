@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_seed_determines_run, interrupt_run, read_events,
-                     scalar_tags, text_tags)
+from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_marked_completed, assert_seed_determines_run,
+                     interrupt_run, read_events, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -242,6 +242,7 @@ def test_short_run_writes_every_tag(ppo, tmp_path, vector_mode):
     assert "hyperparameters" in text_tags(summary["run_dir"])
     returns = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/episodic_return")]
     assert returns == pytest.approx(summary["episode_returns"])
+    assert_marked_completed(summary)
 
 
 def test_beyond_the_report_flags_run(ppo, tmp_path):
@@ -263,6 +264,7 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     assert returncode == 130 and "Traceback" not in err, err
     assert {"charts/episodic_return", "losses/policy_loss"} <= scalar_tags(run_dir)
     assert os.path.exists(os.path.join(run_dir, "ppo-cartpole.cleanrl_model"))
+    assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
 
 
 # --- learning -----------------------------------------------------------------------------------

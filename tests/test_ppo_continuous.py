@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (assert_cli_error, assert_seed_determines_run, interrupt_run, read_events, scalar_tags,
-                     text_tags)
+from helpers import (assert_cli_error, assert_marked_completed, assert_seed_determines_run, interrupt_run,
+                     read_events, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -162,6 +162,7 @@ def test_short_run_writes_every_tag(ppo_continuous, tmp_path, vector_mode):
     assert "hyperparameters" in text_tags(summary["run_dir"])
     stds = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/action_std")]
     assert stds == pytest.approx([0.6, 0.55])  # the std at the end of each rollout
+    assert_marked_completed(summary)
 
 
 def test_envpool_bipedalwalker_run(ppo_continuous, tmp_path):
@@ -193,3 +194,4 @@ def test_ctrl_c_keeps_the_log(tmp_path):
     assert returncode == 130 and "Traceback" not in err, err
     assert os.path.getsize(os.path.join(run_dir, "ppo-bipedalwalker.cleanrl_model")) > 0
     assert "hyperparameters" in text_tags(run_dir)
+    assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
