@@ -14,14 +14,15 @@ _fresh_count = itertools.count()
 SCRIPTS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "cleanrl_style")
 
 
-def load_script(name: str, fresh: bool = False) -> ModuleType:
+def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) -> ModuleType:
     """Import cleanrl_style/<name>.py (the scripts are files, not a package); `fresh` gives a
-    module object of its own that a benchmark may patch."""
+    module object of its own that a benchmark may patch, and is implied by another directory."""
+    fresh = fresh or os.path.abspath(directory) != SCRIPTS_DIR
     if name in sys.modules and not fresh:
         return sys.modules[name]
     # a fresh module is registered under a name of its own: dataclasses look their module up
     module_name = f"{name}__fresh{next(_fresh_count)}" if fresh else name
-    spec = importlib.util.spec_from_file_location(module_name, os.path.join(SCRIPTS_DIR, f"{name}.py"))
+    spec = importlib.util.spec_from_file_location(module_name, os.path.join(directory, f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     sys.modules[module_name] = module
     spec.loader.exec_module(module)

@@ -1,0 +1,255 @@
+"""Figures and a table of a sweep run by reproduce.py, from its TensorBoard event files.
+
+    python benchmarks/plot.py --sweep report      # -> benchmarks/results/report/
+
+One PNG per figure of the report: the mean episodic return over seeds with a +/-1 std band,
+against the episode for DDQN (as the report plots it) and environment steps for PPO. A
+variation's figure (a preset named <best>-<change>) also draws the best setting faintly, and its
+title names the hyperparameter that differs. Where the sweep has a -fast preset, one figure per
+env puts it beside the report's best, against environment steps and against wall seconds.
+table.md and table.csv: per preset, the final return (the mean of the last 100 episodes of each
+seed; mean +/- std over seeds), the steps, the episodes and the wall time.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import glob
+import json
+import os
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+import tyro
+
+from common import SCRIPTS_DIR, load_script
+
+RETURN_TAG = "charts/episodic_return"
+X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}
+TITLES = {"ddqn": "DDQN", "ppo": "PPO", "ppo_continuous": "PPO (continuous)"}
+
+
+@dataclass
+class Config:
+    sweep: str = "report"
+    """the sweep's name, as given to reproduce.py"""
+    runs_root: str = "runs"
+    """the folder that holds the sweeps"""
+    output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
+    """where the PNGs and the table go"""
+    smooth: int = 20
+    """each seed's returns are averaged over this many episodes before the mean over seeds"""
+    final_window: int = 100
+    """the final return is the mean of this many last episodes"""
+    scripts_dir: str = SCRIPTS_DIR
+    """the folder of the scripts (for their presets' hyperparameters)"""
+
+
+@dataclass
+class Run:
+    """One finished run: its returns in the order the episodes ended, with the env step and
+    the wall seconds at which each ended, and the script's summary (completed.json)."""
+
+    returns: np.ndarray
+    steps: np.ndarray
+    seconds: np.ndarray
+    summary: dict = field(default_factory=dict)
+
+
+def read_run(run_dir: str) -> Run:
+    """Read a run folder's episodic returns with tensorboard's own event reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0})  # 0: keep every event
+    accumulator.Reload()
+    events = accumulator.Scalars(RETURN_TAG) if RETURN_TAG in accumulator.Tags()["scalars"] else []
+    start = accumulator.FirstEventTimestamp() if events else 0.0
+    summary = {}
+    if os.path.exists(os.path.join(run_dir, "completed.json")):
+        with open(os.path.join(run_dir, "completed.json")) as f:
+            summary = json.load(f)
+    return Run(
+        returns=np.array([e.value for e in events], dtype=np.float64),
+        steps=np.array([e.step for e in events], dtype=np.int64),
+        seconds=np.array([e.wall_time - start for e in events], dtype=np.float64),
+        summary=summary,
+    )
+
+
+def load_sweep(runs_root: str, sweep: str) -> dict[tuple[str, str], list[Run]]:
+    """{(script, preset): [Run per finished seed]} of a sweep; unfinished runs are left out."""
+    runs: dict[tuple[str, str], list[Run]] = {}
+    pattern = os.path.join(glob.escape(os.path.join(runs_root, sweep)), "*", "*", "seed-*", "*", "completed.json")
+    for marker in sorted(glob.glob(pattern)):
+        run_dir = os.path.dirname(marker)
+        preset_dir = os.path.dirname(os.path.dirname(run_dir))
+        key = (os.path.basename(os.path.dirname(preset_dir)), os.path.basename(preset_dir))
+        runs.setdefault(key, []).append(read_run(run_dir))
+    return runs
+
+
+def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last `window` values at each index (fewer at the start)."""
+    sums = np.cumsum(np.insert(np.asarray(x, dtype=np.float64), 0, 0.0))
+    counts = np.minimum(np.arange(1, len(x) + 1), window)
+    return (sums[1:] - sums[np.arange(1, len(x) + 1) - counts]) / counts
+
+
+def final_return(run: Run, window: int = 100) -> float:
+    """The mean of the last `window` episodes' returns (nan without episodes)."""
+    return float(np.mean(run.returns[-window:])) if len(run.returns) else float("nan")
+
+
+def curve(runs: list[Run], x: str, smooth: int, points: int = 200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, mean, std) over seeds of the smoothed returns. x='episode': episode numbers up to the
+    shortest seed's count; x='steps' or 'seconds': a common grid up to the shortest seed's end,
+    each seed's smoothed curve interpolated onto it."""
+    runs = [run for run in runs if len(run.returns)]
+    if not runs:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    smoothed = [trailing_mean(run.returns, smooth) for run in runs]
+    if x == "episode":
+        length = min(len(s) for s in smoothed)
+        values = np.stack([s[:length] for s in smoothed])
+        grid = np.arange(1, length + 1)
+    else:
+        positions = [run.steps if x == "steps" else run.seconds for run in runs]
+        end = min(p[-1] for p in positions)
+        grid = np.linspace(max(p[0] for p in positions), end, points)
+        values = np.stack([np.interp(grid, p, s) for p, s in zip(positions, smoothed)])
+    return grid, values.mean(0), values.std(0)
+
+
+def best_of(preset: str, presets: list[str]) -> str | None:
+    """The setting a preset varies: the longest other preset whose name plus '-' begins it."""
+    parents = [p for p in presets if p != preset and preset.startswith(p + "-")]
+    return max(parents, key=len) if parents else None
+
+
+def changes(args, best_args) -> dict[str, tuple]:
+    """The hyperparameters in which two presets differ: {field: (value, best's value)}."""
+    return {f.name: (getattr(args, f.name), getattr(best_args, f.name)) for f in dataclasses.fields(args)
+            if f.name != "exp_name" and getattr(args, f.name) != getattr(best_args, f.name)}
+
+
+def describe(found: dict[str, tuple]) -> str:
+    return ", ".join(f"{name}={value} (best: {best})" for name, (value, best) in found.items())
+
+
+def draw(ax, runs: list[Run], x: str, smooth: int, label: str, faint: bool = False, color=None) -> None:
+    grid, mean, std = curve(runs, x, smooth)
+    alpha = 0.35 if faint else 1.0
+    (line,) = ax.plot(grid, mean, label=f"{label} ({len(runs)} seeds)", alpha=alpha, color=color,
+                      linewidth=1.0 if faint else 1.5)
+    ax.fill_between(grid, mean - std, mean + std, color=line.get_color(), alpha=0.08 if faint else 0.2, linewidth=0)
+
+
+X_LABELS = {"episode": "episode", "steps": "environment steps", "seconds": "wall seconds"}
+
+
+def figures(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[str]:
+    """Draw every figure of the sweep into config.output; return the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(config.output, exist_ok=True)
+    written = []
+    scripts = sorted({script for script, _ in runs})
+    for script in scripts:
+        presets = load_script(script, fresh=True, directory=config.scripts_dir).PRESETS
+        mine = [preset for s, preset in runs if s == script]
+        x = X_BY_SCRIPT[script]
+        for preset in mine:
+            if preset.endswith("-fast"):
+                continue
+            args = presets[preset][1]
+            best = best_of(preset, list(presets))
+            fig, ax = plt.subplots(figsize=(7, 4.2))
+            if best is not None:
+                if (script, best) in runs:
+                    draw(ax, runs[(script, best)], x, config.smooth, f"{best} (best)", faint=True, color="gray")
+                title = f"{TITLES[script]} {args.env_id}: {describe(changes(args, presets[best][1]))}"
+            else:
+                title = f"{TITLES[script]} {args.env_id}: the report's best setting"
+            draw(ax, runs[(script, preset)], x, config.smooth, preset)
+            ax.set(title=title, xlabel=X_LABELS[x], ylabel=f"episodic return (mean of {config.smooth}), mean +/- std")
+            ax.title.set_fontsize(9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+            written.append(save(fig, config.output, f"{script}_{preset}.png"))
+        for preset in mine:
+            best = best_of(preset, list(presets))
+            if not preset.endswith("-fast") or (script, best) not in runs:
+                continue
+            fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+            for ax, x_fast in zip(axes, ("steps", "seconds")):
+                draw(ax, runs[(script, best)], x_fast, config.smooth, f"{best} (report)")
+                draw(ax, runs[(script, preset)], x_fast, config.smooth, preset)
+                ax.set(xlabel=X_LABELS[x_fast])
+                ax.grid(alpha=0.3)
+            axes[0].set_ylabel(f"episodic return (mean of {config.smooth}), mean +/- std")
+            axes[0].legend(fontsize=8)
+            fig.suptitle(f"{TITLES[script]} {presets[preset][1].env_id}: {preset} beside the report's {best}", fontsize=10)
+            written.append(save(fig, config.output, f"{script}_{preset}.png"))
+        plt.close("all")
+    return written
+
+
+def save(fig, folder: str, name: str) -> str:
+    path = os.path.join(folder, name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
+    """One row per preset: seeds, final return (mean +/- std over seeds), steps, episodes, wall seconds."""
+    rows = []
+    for (script, preset), seeds in sorted(runs.items()):
+        finals = [final_return(run, config.final_window) for run in seeds]
+        seconds = [run.summary.get("seconds", float("nan")) for run in seeds]
+        env_id = load_script(script, fresh=True, directory=config.scripts_dir).PRESETS[preset][1].env_id
+        rows.append({
+            "script": script, "preset": preset, "env_id": env_id, "seeds": len(seeds),
+            "final_return_mean": round(float(np.mean(finals)), 1), "final_return_std": round(float(np.std(finals)), 1),
+            "steps": int(np.mean([run.summary.get("global_step", run.steps[-1] if len(run.steps) else 0) for run in seeds])),
+            "episodes": int(np.mean([len(run.returns) for run in seeds])),
+            "wall_seconds": round(float(np.mean(seconds)), 1),
+        })
+    return rows
+
+
+def write_table(rows: list[dict], folder: str) -> list[str]:
+    os.makedirs(folder, exist_ok=True)
+    csv_path, md_path = os.path.join(folder, "table.csv"), os.path.join(folder, "table.md")
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["script"])
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = ["| script | preset | env | seeds | final return (last 100 episodes) | steps | episodes | wall s |",
+             "|-|-|-|-|-|-|-|-|"]
+    lines += [f"| {r['script']} | {r['preset']} | {r['env_id']} | {r['seeds']} | "
+              f"{r['final_return_mean']:.1f} +/- {r['final_return_std']:.1f} | {r['steps']} | {r['episodes']} | "
+              f"{r['wall_seconds']:.0f} |" for r in rows]
+    with open(md_path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return [md_path, csv_path]
+
+
+def main(config: Config) -> list[str]:
+    runs = load_sweep(config.runs_root, config.sweep)
+    if not runs:
+        print(f"plot.py: error: no finished runs under {os.path.join(config.runs_root, config.sweep)}", file=sys.stderr)
+        sys.exit(2)
+    written = figures(runs, config) + write_table(table(runs, config), config.output)
+    for path in written:
+        print(path)
+    return written
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

@@ -1,0 +1,386 @@
+"""Reproduce the report's hyperparameter study: presets x seeds, each run a subprocess of its
+single-file script with its own flags, `--workers` at a time, on this machine or on Ray.
+
+    python benchmarks/reproduce.py                            # every report preset, seeds 1-5
+    python benchmarks/reproduce.py --fast                     # ... and the -fast presets beside them
+    python benchmarks/reproduce.py --presets ddqn:cartpole ddqn:cartpole-buffer-500 --seeds 3
+    python benchmarks/reproduce.py --backend ray --ray-address auto   # over a Ray cluster
+
+A run goes to <runs-root>/<sweep>/<script>/<preset>/seed-<k>/: the script's TensorBoard run
+folder and log.txt, its stdout and stderr. The scripts write completed.json into their run
+folder when they finish, so running the same command again skips finished runs and re-runs
+interrupted or failed ones. Failures are listed at the end with their logs' last lines.
+`python benchmarks/plot.py --sweep <sweep>` then draws the study's figures and table.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import glob
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Literal
+
+import tyro
+
+from common import SCRIPTS_DIR, load_script
+
+SCRIPTS = ("ddqn", "ppo", "ppo_continuous")
+LOG_FILE = "log.txt"
+# one thread per run: several runs share the cores, and torch's threads would fight over them
+ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def script_presets(script: str, scripts_dir: str = SCRIPTS_DIR) -> dict:
+    """The PRESETS of scripts_dir/<script>.py: {name: (description, Args)}."""
+    return load_script(script, fresh=True, directory=scripts_dir).PRESETS
+
+
+def is_report_preset(name: str, description: str) -> bool:
+    """The report's own settings; the rest are described as 'beyond the report'."""
+    return not description.startswith("beyond the report")
+
+
+def default_presets(fast: bool = False, scripts_dir: str = SCRIPTS_DIR) -> list[str]:
+    """Every report preset of the three scripts as 'script:preset', with the -fast ones if asked."""
+    chosen = []
+    for script in SCRIPTS:
+        for name, (description, _) in script_presets(script, scripts_dir).items():
+            if is_report_preset(name, description) or (fast and name.endswith("-fast")):
+                chosen.append(f"{script}:{name}")
+    return chosen
+
+
+@dataclass
+class Config:
+    sweep: str = "report"
+    """name of the sweep: its runs go to <runs-root>/<sweep>/"""
+    presets: list[str] | None = None
+    """'script:preset' pairs to run (default: every report preset of ddqn, ppo and ppo_continuous)"""
+    fast: bool = False
+    """also run the -fast presets (plot.py draws them beside the report's)"""
+    seeds: int = 5
+    """each preset runs with seeds 1..seeds"""
+    workers: int = os.cpu_count() or 1
+    """runs at a time on the local backend (each with one torch thread)"""
+    backend: Literal["local", "ray"] = "local"
+    """local: subprocesses on this machine; ray: one Ray task per run (pip install -e '.[ray]')"""
+    ray_address: str | None = None
+    """the Ray cluster to join ('auto', 'ray://head:10001'); none starts Ray on this machine"""
+    runs_root: str = "runs"
+    """the folder that holds the sweeps"""
+    extra: str = ""
+    """flags for every run, as one string after '=': --extra='--total-timesteps 20000'"""
+    scripts_dir: str = SCRIPTS_DIR
+    """the folder of the scripts to run (a modified copy, say)"""
+    log_lines: int = 15
+    """how many of a failed run's last log lines are shown"""
+
+
+@dataclass(eq=False)  # jobs are told apart by identity
+class Job:
+    script: str
+    preset: str
+    seed: int
+    job_dir: str
+    argv: list[str]
+
+    @property
+    def name(self) -> str:
+        return f"{self.script}:{self.preset} seed {self.seed}"
+
+
+def fail(message: str) -> None:
+    print(f"reproduce.py: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def plan(config: Config) -> list[Job]:
+    """The sweep's jobs, in order; raises ValueError on an unknown script, preset or flag."""
+    if config.seeds < 1:
+        raise ValueError(f"--seeds must be at least 1, got {config.seeds}")
+    if config.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {config.workers}")
+    entries = config.presets if config.presets is not None else default_presets(config.fast, config.scripts_dir)
+    if config.presets is not None and config.fast:
+        entries = entries + [e for e in default_presets(True, config.scripts_dir) if e.endswith("-fast") and e not in entries]
+    extra = shlex.split(config.extra)
+    sweep_dir = os.path.join(config.runs_root, config.sweep)
+    jobs, modules = [], {}
+    for entry in entries:
+        script, _, preset = entry.partition(":")
+        if script not in SCRIPTS or not preset:
+            raise ValueError(f"'{entry}' is not script:preset with script one of {', '.join(SCRIPTS)}")
+        if script not in modules:
+            modules[script] = load_script(script, fresh=True, directory=config.scripts_dir)
+        if preset not in modules[script].PRESETS:
+            raise ValueError(f"{script}.py has no preset '{preset}'; it has: {', '.join(modules[script].PRESETS)}")
+        check_flags(modules[script], script, preset, extra)
+        for seed in range(1, config.seeds + 1):
+            job_dir = os.path.join(sweep_dir, script, preset, f"seed-{seed}")
+            argv = [preset, "--seed", str(seed), "--torch-threads", "1", *extra]
+            jobs.append(Job(script, preset, seed, job_dir, argv))
+    return jobs
+
+
+def check_flags(module, script: str, preset: str, extra: list[str]) -> None:
+    """Parse the flags as the script will, so that a bad one stops the sweep before any run."""
+    try:
+        module.cli([preset, *extra])
+    except SystemExit as error:
+        if error.code:
+            raise ValueError(f"{script}.py {preset} rejects --extra='{shlex.join(extra)}' (its message is above)") from None
+
+
+def completed_runs(job_dir: str) -> list[str]:
+    """The run folders under job_dir that their script marked finished."""
+    return sorted(os.path.dirname(p) for p in glob.glob(os.path.join(glob.escape(job_dir), "*", "completed.json")))
+
+
+_children: set[subprocess.Popen] = set()  # the runs in progress, to interrupt them on Ctrl-C
+
+
+def run_script(script_path: str, argv: list[str], job_dir: str) -> tuple[int, float]:
+    """Run one script into job_dir (its run folder and log.txt); return the exit code and seconds."""
+    os.makedirs(job_dir, exist_ok=True)
+    start = time.perf_counter()
+    with open(os.path.join(job_dir, LOG_FILE), "w") as log:
+        process = subprocess.Popen(
+            [sys.executable, script_path, *argv, "--runs-dir", job_dir],
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env={**os.environ, **ONE_THREAD_ENV},
+        )
+        _children.add(process)
+        try:
+            returncode = process.wait()
+        finally:
+            _children.discard(process)
+    return returncode, time.perf_counter() - start
+
+
+def log_tail(job_dir: str, lines: int) -> list[str]:
+    try:
+        with open(os.path.join(job_dir, LOG_FILE), errors="replace") as f:
+            return f.read().splitlines()[-lines:]
+    except OSError:
+        return ["(no log)"]
+
+
+class LocalBackend:
+    """Subprocesses on this machine, `workers` at a time (threads only wait on them)."""
+
+    def __init__(self, config: Config):
+        self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=config.workers)
+        self.scripts_dir = config.scripts_dir
+        self.slots = config.workers
+
+    def submit(self, job: Job) -> concurrent.futures.Future:
+        return self.pool.submit(run_script, os.path.join(self.scripts_dir, f"{job.script}.py"), job.argv, job.job_dir)
+
+    def wait(self, pending: list, timeout: float) -> list:
+        done, _ = concurrent.futures.wait(pending, timeout=timeout, return_when=concurrent.futures.FIRST_COMPLETED)
+        return list(done)
+
+    def result(self, future) -> tuple[int, float]:
+        return future.result()
+
+    def close(self, cancel: bool = False) -> None:
+        if cancel:  # the scripts close their runs on SIGINT, keeping what they logged
+            for process in list(_children):
+                process.send_signal(signal.SIGINT)
+        self.pool.shutdown(wait=True, cancel_futures=cancel)
+
+
+class RayBackend:
+    """One Ray task per run. The task ships the single-file script's source and returns the run's
+    files, so the machines of a cluster need the same packages but no shared disk."""
+
+    def __init__(self, config: Config):
+        import ray
+
+        self.ray = ray
+        if __name__ != "__main__":  # imported (by the tests, say): workers cannot import this module
+            ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        ray.init(address=config.ray_address, include_dashboard=False, log_to_driver=False,
+                 **({} if config.ray_address else {"num_cpus": config.workers}))
+        self.slots = int(ray.cluster_resources().get("CPU", config.workers))
+        self.scripts_dir = config.scripts_dir
+        self.task = ray.remote(num_cpus=1, max_retries=0)(run_shipped)
+        self.jobs = {}
+
+    def submit(self, job: Job):
+        with open(os.path.join(self.scripts_dir, f"{job.script}.py")) as f:
+            source = f.read()
+        ref = self.task.remote(f"{job.script}.py", source, job.argv)
+        self.jobs[ref] = job
+        return ref
+
+    def wait(self, pending: list, timeout: float) -> list:
+        done, _ = self.ray.wait(pending, num_returns=1, timeout=timeout)
+        return done
+
+    def result(self, ref) -> tuple[int, float]:
+        job = self.jobs.pop(ref)
+        try:
+            returncode, seconds, files = self.ray.get(ref)
+        except Exception as error:  # the task or its node died: report it as the run's log
+            os.makedirs(job.job_dir, exist_ok=True)
+            with open(os.path.join(job.job_dir, LOG_FILE), "w") as f:
+                f.write(f"Ray task failed: {error}\n")
+            return 1, 0.0
+        for relative, data in files.items():
+            path = os.path.join(job.job_dir, relative)
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with open(path, "wb") as f:
+                f.write(data)
+        return returncode, seconds
+
+    def close(self, cancel: bool = False) -> None:
+        self.ray.shutdown()
+
+
+def run_shipped(script_file: str, source: str, argv: list[str]) -> tuple[int, float, dict[str, bytes]]:
+    """A Ray task: run a script from its source in a scratch folder; return the exit code, the
+    seconds and every file the run wrote, by path relative to its job folder."""
+    import os
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as scratch:
+        script_path = os.path.join(scratch, script_file)
+        with open(script_path, "w") as f:
+            f.write(source)
+        job_dir = os.path.join(scratch, "job")
+        returncode, seconds = run_script(script_path, argv, job_dir)
+        files = {}
+        for folder, _, names in os.walk(job_dir):
+            for name in names:
+                path = os.path.join(folder, name)
+                with open(path, "rb") as f:
+                    files[os.path.relpath(path, job_dir)] = f.read()
+    return returncode, seconds, files
+
+
+class Display:
+    """Runs done, running and failed, and the time left: one refreshed line on a terminal, a
+    plain line whenever the counts change (or every minute) elsewhere."""
+
+    def __init__(self, total: int, skipped: int, slots: int, known_seconds: dict[str, list[float]]):
+        self.total, self.skipped, self.slots = total, skipped, slots
+        self.seconds = known_seconds  # per preset, from this sweep's finished runs
+        self.tty = sys.stdout.isatty()
+        self.last_line, self.last_print = "", 0.0
+
+    def estimate(self, job: Job) -> float | None:
+        durations = self.seconds.get(f"{job.script}:{job.preset}") or [s for v in self.seconds.values() for s in v]
+        return sum(durations) / len(durations) if durations else None
+
+    def seconds_left(self, queued: list[Job], running: dict[Job, float]) -> float | None:
+        now, work = time.perf_counter(), 0.0
+        for job in queued:
+            estimate = self.estimate(job)
+            if estimate is None:
+                return None
+            work += estimate
+        for job, started in running.items():
+            estimate = self.estimate(job)
+            if estimate is None:
+                return None
+            work += max(estimate - (now - started), 0.0)
+        return work / max(min(self.slots, len(queued) + len(running)), 1)
+
+    def show(self, done: int, failed: int, queued: list[Job], running: dict[Job, float], final: bool = False) -> None:
+        left = self.seconds_left(queued, running)
+        left_text = "unknown" if left is None else f"{left / 60:.0f} min" if left >= 90 else f"{left:.0f} s"
+        line = (f"{done + self.skipped}/{self.total} done ({self.skipped} skipped), {len(running)} running, "
+                f"{failed} failed, time left: {left_text if queued or running else '0 s'}")
+        if self.tty:
+            print(f"\r{line}\033[K", end="\n" if final else "", flush=True)
+        elif final or line.split(", time left")[0] != self.last_line or time.perf_counter() - self.last_print > 60:
+            print(line, flush=True)
+            self.last_line, self.last_print = line.split(", time left")[0], time.perf_counter()
+
+
+def known_durations(jobs: list[Job]) -> dict[str, list[float]]:
+    """Wall seconds of the sweep's finished runs per preset, as their completed.json says."""
+    import json
+
+    seconds: dict[str, list[float]] = {}
+    for job in jobs:
+        for run in completed_runs(job.job_dir):
+            with open(os.path.join(run, "completed.json")) as f:
+                seconds.setdefault(f"{job.script}:{job.preset}", []).append(float(json.load(f)["seconds"]))
+    return seconds
+
+
+def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], object] | None = None) -> dict:
+    """Run the jobs not yet finished; return {'ran': [...], 'skipped': [...], 'failed': [(job, code, tail)]}."""
+    todo = [job for job in jobs if not completed_runs(job.job_dir)]
+    skipped = [job for job in jobs if job not in todo]
+    outcome = {"ran": [], "skipped": skipped, "failed": [], "interrupted": False}
+    if not todo:
+        print(f"all {len(jobs)} runs of sweep '{config.sweep}' are finished")
+        return outcome
+    for job in todo:  # what an interrupted or failed run left behind would mix with the new run
+        shutil.rmtree(job.job_dir, ignore_errors=True)
+    backend = (make_backend or (RayBackend if config.backend == "ray" else LocalBackend))(config)
+    display = Display(len(jobs), len(skipped), backend.slots, known_durations(jobs))
+    queued, running, futures = list(todo), {}, {}
+    try:
+        while queued or running:
+            while queued and len(running) < backend.slots:
+                job = queued.pop(0)
+                futures[backend.submit(job)] = job
+                running[job] = time.perf_counter()
+            display.show(len(outcome["ran"]), len(outcome["failed"]), queued, running)
+            for future in backend.wait(list(futures), timeout=1.0):
+                job = futures.pop(future)
+                returncode, seconds = backend.result(future)
+                del running[job]
+                if returncode == 0 and completed_runs(job.job_dir):
+                    outcome["ran"].append(job)
+                    display.seconds.setdefault(f"{job.script}:{job.preset}", []).append(seconds)
+                else:
+                    outcome["failed"].append((job, returncode, log_tail(job.job_dir, config.log_lines)))
+        display.show(len(outcome["ran"]), len(outcome["failed"]), queued, running, final=True)
+        backend.close()
+    except KeyboardInterrupt:
+        outcome["interrupted"] = True
+        print(f"\ninterrupted: {len(running)} running and {len(queued)} queued runs will run when the sweep runs again",
+              file=sys.stderr)
+        backend.close(cancel=True)
+    return outcome
+
+
+def report(outcome: dict, config: Config) -> int:
+    """Print the failures with their logs' last lines; return the exit code."""
+    for job, returncode, tail in outcome["failed"]:
+        print(f"\nFAILED {job.name} (exit code {returncode}); {os.path.join(job.job_dir, LOG_FILE)} ends:", file=sys.stderr)
+        for line in tail:
+            print(f"    {line}", file=sys.stderr)
+    print(f"sweep '{config.sweep}': {len(outcome['ran'])} ran, {len(outcome['skipped'])} skipped (finished before), "
+          f"{len(outcome['failed'])} failed; runs in {os.path.join(config.runs_root, config.sweep)}")
+    if outcome["interrupted"]:
+        return 130
+    return 1 if outcome["failed"] else 0
+
+
+def main(config: Config) -> int:
+    if config.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            fail("--backend ray needs Ray: pip install -e '.[ray]'")
+    try:
+        jobs = plan(config)
+    except ValueError as error:
+        fail(str(error))
+    return report(sweep(config, jobs), config)
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Config)))

@@ -1,0 +1,214 @@
+"""benchmarks/reproduce.py and benchmarks/plot.py on a tiny sweep: 2 presets x 2 seeds of a few
+hundred steps each, on the local backend and on a local Ray instance; resuming, failures."""
+
+import csv
+import glob
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from torch.utils.tensorboard import SummaryWriter
+
+import plot
+import reproduce
+from helpers import ROOT
+
+TINY = ["ddqn:cartpole", "ddqn:cartpole-buffer-500"]
+TINY_FLAGS = "--total-timesteps 300"
+
+
+def tiny_config(tmp_path, **changes) -> reproduce.Config:
+    fields = dict(sweep="tiny", presets=TINY, seeds=2, workers=2, runs_root=str(tmp_path / "runs"), extra=TINY_FLAGS)
+    return reproduce.Config(**{**fields, **changes})
+
+
+def run_folders(config) -> dict[str, list[str]]:
+    """{job folder: [its run folders]} of a sweep."""
+    folders = {}
+    for job_dir in glob.glob(os.path.join(config.runs_root, config.sweep, "*", "*", "seed-*")):
+        folders[job_dir] = sorted(p for p in os.listdir(job_dir) if os.path.isdir(os.path.join(job_dir, p)))
+    return folders
+
+
+def test_the_default_sweep_is_every_report_preset_and_fast_adds_the_fast_ones():
+    presets = reproduce.default_presets()
+    assert "ddqn:cartpole" in presets and "ddqn:lunarlander-train-freq-12" in presets
+    assert "ppo:lunarlander-actor-lr-3e-3" in presets and "ppo_continuous:bipedalwalker-update-30000" in presets
+    assert not [p for p in presets if p.endswith("-fast") or p == "ppo:cartpole"]
+    assert len(presets) == 8 + 5 + 5
+    fast = set(reproduce.default_presets(fast=True)) - set(presets)
+    assert fast == {"ddqn:cartpole-fast", "ddqn:lunarlander-fast", "ppo:lunarlander-fast",
+                    "ppo_continuous:bipedalwalker-fast"}
+
+
+def test_plan_gives_each_seed_its_folder_and_flags(tmp_path):
+    jobs = reproduce.plan(tiny_config(tmp_path))
+    assert [(job.preset, job.seed) for job in jobs] == [("cartpole", 1), ("cartpole", 2),
+                                                        ("cartpole-buffer-500", 1), ("cartpole-buffer-500", 2)]
+    assert jobs[1].job_dir == os.path.join(str(tmp_path / "runs"), "tiny", "ddqn", "cartpole", "seed-2")
+    assert jobs[1].argv == ["cartpole", "--seed", "2", "--torch-threads", "1", "--total-timesteps", "300"]
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(presets=["ddqn:no-such-preset"]), "ddqn.py has no preset 'no-such-preset'"),
+    (dict(presets=["dqn:cartpole"]), "is not script:preset"),
+    (dict(seeds=0), "--seeds must be at least 1"),
+    (dict(extra="--buffer-size 0"), "rejects --extra='--buffer-size 0'"),
+])
+def test_bad_sweeps_are_refused_before_any_run(tmp_path, changes, message):
+    with pytest.raises(ValueError, match=message):
+        reproduce.plan(tiny_config(tmp_path, **changes))
+    assert not os.path.exists(tmp_path / "runs")
+
+
+def test_the_command_line_refuses_an_unknown_preset_in_one_line(tmp_path):
+    result = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "--presets", "ppo:lunarlander-k-99",
+         "--runs-root", str(tmp_path)], capture_output=True, text=True)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines()[-1].startswith("reproduce.py: error: ppo.py has no preset 'lunarlander-k-99'")
+    assert "Traceback" not in result.stderr
+
+
+def check_sweep_outputs(config, tmp_path):
+    """Every run finished and marked; plot.py draws both figures and a table of 2 seeds each."""
+    folders = run_folders(config)
+    assert len(folders) == 4 and all(len(runs) == 1 for runs in folders.values())
+    for job_dir, (run,) in folders.items():
+        summary = json.load(open(os.path.join(job_dir, run, "completed.json")))
+        assert summary["global_step"] == 300 and not summary["interrupted"]
+        assert glob.glob(os.path.join(job_dir, run, "events.out.tfevents.*"))
+        assert os.path.getsize(os.path.join(job_dir, reproduce.LOG_FILE)) > 0
+    output = str(tmp_path / "figures")
+    written = plot.main(plot.Config(sweep=config.sweep, runs_root=config.runs_root, output=output))
+    assert {os.path.basename(p) for p in written} == {"ddqn_cartpole.png", "ddqn_cartpole-buffer-500.png",
+                                                      "table.md", "table.csv"}
+    assert all(os.path.getsize(p) > 0 for p in written)
+    rows = list(csv.DictReader(open(os.path.join(output, "table.csv"))))
+    assert [(r["preset"], r["seeds"], r["steps"]) for r in rows] == [("cartpole", "2", "300"),
+                                                                     ("cartpole-buffer-500", "2", "300")]
+
+
+def test_a_local_sweep_runs_resumes_and_plots(tmp_path):
+    config = tiny_config(tmp_path)
+    outcome = reproduce.sweep(config, reproduce.plan(config))
+    assert len(outcome["ran"]) == 4 and not outcome["failed"] and not outcome["skipped"]
+    check_sweep_outputs(config, tmp_path)
+
+    # an interrupted run leaves a run folder without completed.json: only that one runs again
+    before = run_folders(config)
+    interrupted = os.path.join(config.runs_root, "tiny", "ddqn", "cartpole", "seed-2")
+    os.remove(os.path.join(interrupted, before[interrupted][0], "completed.json"))
+    outcome = reproduce.sweep(config, reproduce.plan(config))
+    assert [job.name for job in outcome["ran"]] == ["ddqn:cartpole seed 2"] and len(outcome["skipped"]) == 3
+    after = run_folders(config)
+    assert {k: v for k, v in after.items() if k != interrupted} == {k: v for k, v in before.items() if k != interrupted}
+    assert len(after[interrupted]) == 1  # the partial run was cleared, not kept beside the new one
+
+    outcome = reproduce.sweep(config, reproduce.plan(config))
+    assert not outcome["ran"] and len(outcome["skipped"]) == 4
+
+
+def test_a_ray_sweep_runs_the_same_jobs_and_returns_their_files(tmp_path):
+    pytest.importorskip("ray")
+    config = tiny_config(tmp_path, backend="ray")
+    outcome = reproduce.sweep(config, reproduce.plan(config))
+    assert len(outcome["ran"]) == 4 and not outcome["failed"]
+    check_sweep_outputs(config, tmp_path)
+
+
+def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
+    scripts = tmp_path / "scripts"
+    scripts.mkdir()
+    source = open(os.path.join(reproduce.SCRIPTS_DIR, "ddqn.py")).read()
+    broken = source.replace('def main(args: Args) -> dict:\n', 'def main(args: Args) -> dict:\n'
+                            '    if args.buffer_size == 500:\n        raise RuntimeError("replay memory on fire")\n', 1)
+    assert broken != source
+    (scripts / "ddqn.py").write_text(broken)
+    config = tiny_config(tmp_path, scripts_dir=str(scripts))
+    outcome = reproduce.sweep(config, reproduce.plan(config))
+    assert len(outcome["ran"]) == 2
+    assert [(job.name, code) for job, code, _ in outcome["failed"]] == [("ddqn:cartpole-buffer-500 seed 1", 1),
+                                                                        ("ddqn:cartpole-buffer-500 seed 2", 1)]
+    assert outcome["failed"][0][2][-1] == "RuntimeError: replay memory on fire"
+    assert reproduce.report(outcome, config) == 1
+    err = capsys.readouterr().err
+    assert "FAILED ddqn:cartpole-buffer-500 seed 2 (exit code 1)" in err and "    RuntimeError: replay memory on fire" in err
+
+    # fixed, the sweep runs the failed runs again and skips the finished ones
+    shutil.copy(os.path.join(reproduce.SCRIPTS_DIR, "ddqn.py"), scripts / "ddqn.py")
+    outcome = reproduce.sweep(config, reproduce.plan(config))
+    assert sorted(job.name for job in outcome["ran"]) == ["ddqn:cartpole-buffer-500 seed 1", "ddqn:cartpole-buffer-500 seed 2"]
+    assert len(outcome["skipped"]) == 2 and not outcome["failed"]
+
+
+def write_returns(run_dir, returns, steps):
+    writer = SummaryWriter(run_dir)
+    for ret, step in zip(returns, steps):
+        writer.add_scalar(plot.RETURN_TAG, ret, step)
+    writer.close()
+    with open(os.path.join(run_dir, "completed.json"), "w") as f:
+        json.dump({"global_step": int(steps[-1]), "seconds": 12.5}, f)
+
+
+def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
+    sweep = tmp_path / "runs" / "hand"
+    # seed 1: 150 episodes returning 0..149; seed 2: 120 episodes returning 10 each
+    write_returns(str(sweep / "ddqn" / "cartpole" / "seed-1" / "run"), np.arange(150.0), np.arange(1, 151) * 10)
+    write_returns(str(sweep / "ddqn" / "cartpole" / "seed-2" / "run"), np.full(120, 10.0), np.arange(1, 121) * 5)
+    runs = plot.load_sweep(str(tmp_path / "runs"), "hand")
+    first, second = runs[("ddqn", "cartpole")]
+    np.testing.assert_array_equal(first.returns, np.arange(150.0))
+    np.testing.assert_array_equal(second.steps, np.arange(1, 121) * 5)
+    assert plot.final_return(first) == np.mean(np.arange(50.0, 150.0))  # the last 100 episodes
+    assert plot.final_return(second) == 10.0
+    np.testing.assert_allclose(plot.trailing_mean(np.array([1.0, 3.0, 5.0, 7.0]), 2), [1.0, 2.0, 4.0, 6.0])
+
+    grid, mean, std = plot.curve([first, second], "episode", smooth=1)
+    assert len(grid) == 120 and grid[0] == 1  # up to the shorter seed
+    np.testing.assert_allclose(mean, (np.arange(120.0) + 10) / 2)
+    np.testing.assert_allclose(std, np.abs(np.arange(120.0) - 10) / 2)
+    grid, mean, _ = plot.curve([first, second], "steps", smooth=1, points=5)
+    assert grid[0] == 10 and grid[-1] == 600  # the later start, the earlier end
+    np.testing.assert_allclose(mean, (np.interp(grid, first.steps, first.returns) + 10) / 2)
+
+    rows = plot.table(runs, plot.Config(sweep="hand", runs_root=str(tmp_path / "runs")))
+    assert rows == [{"script": "ddqn", "preset": "cartpole", "env_id": "CartPole-v1", "seeds": 2,
+                     "final_return_mean": round((99.5 + 10) / 2, 1), "final_return_std": round((99.5 - 10) / 2, 1),
+                     "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5}]
+
+
+def test_a_variation_names_the_hyperparameter_it_changes(ddqn, ppo):
+    assert plot.best_of("cartpole-buffer-500", list(ddqn.PRESETS)) == "cartpole"
+    assert plot.best_of("cartpole", list(ddqn.PRESETS)) is None
+    found = plot.changes(ddqn.PRESETS["cartpole-train-freq-10"][1], ddqn.PRESETS["cartpole"][1])
+    assert plot.describe(found) == "train_frequency=10 (best: 4)"
+    found = plot.changes(ppo.PRESETS["lunarlander-actor-lr-3e-3"][1], ppo.PRESETS["lunarlander"][1])
+    assert plot.describe(found) == "actor_learning_rate=0.003 (best: 0.0003)"
+
+
+def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_path):
+    runs_root = tmp_path / "runs"
+    command = [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "--sweep", "long", "--presets",
+               "ddqn:cartpole", "--seeds", "1", "--runs-root", str(runs_root),
+               "--extra=--total-episodes 1000000 --total-timesteps 100000000"]
+    # a session of its own: the SIGINT reaches the sweep alone, which must pass it to its runs
+    sweep = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    job_dir = runs_root / "long" / "ddqn" / "cartpole" / "seed-1"
+    for _ in range(600):
+        if "step " in (job_dir / reproduce.LOG_FILE).read_text() if (job_dir / reproduce.LOG_FILE).exists() else False:
+            break  # the run is in its training loop
+        time.sleep(0.1)
+    sweep.send_signal(signal.SIGINT)
+    _, err = sweep.communicate(timeout=120)
+    assert sweep.returncode == 130
+    assert "interrupted: 1 running and 0 queued runs will run when the sweep runs again" in err
+    (run,) = [p for p in job_dir.iterdir() if p.is_dir()]
+    assert glob.glob(str(run / "events.out.tfevents.*")) and not (run / "completed.json").exists()
+    assert "interrupted at step" in (job_dir / reproduce.LOG_FILE).read_text()
