@@ -1,0 +1,278 @@
+"""The report's claims beside what a sweep measured, each with a verdict: REPRODUCTION.md.
+
+    python benchmarks/claims.py --sweeps report        # -> benchmarks/results/report/REPRODUCTION.md
+
+Each claim is a metric computed per seed and a test that decides it:
+- against the best setting: the claim names a direction (lower, higher); with d the difference
+  of the seed means and se its standard error (sqrt(s1^2/n1 + s2^2/n2), sample stds), the
+  claim is reproduced when d lies in the claimed direction by more than se, not reproduced
+  when it lies the other way by more than se, and inconclusive in between;
+- against zero (a trend): the same with the seeds' mean and its standard error;
+- against a range (a level such as "close to 200"): the mean over seeds inside the range, or not;
+- a spread ("higher variance"): the std over seeds at least 1.5x the best's (reproduced), at
+  most 1/1.5x (not reproduced), or in between (inconclusive).
+A claim whose presets the sweep has not finished reads "not run".
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import tyro
+
+from plot import Run, load_sweep, trailing_mean
+
+REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
+
+
+# --- per-seed metrics --------------------------------------------------------------------------
+
+
+def final_return(run: Run) -> float:
+    """Mean return of the last 100 episodes."""
+    return float(np.mean(run.returns[-100:]))
+
+
+def episodes_mean(first: int, last: int) -> Callable[[Run], float]:
+    """Mean return of episodes first..last (counted from 1)."""
+    return lambda run: float(np.mean(run.returns[first - 1:last]))
+
+
+def episodes_std(first: int, last: int) -> Callable[[Run], float]:
+    """Std of the returns of episodes first..last, the seed's own spread."""
+    return lambda run: float(np.std(run.returns[first - 1:last]))
+
+
+def last_episodes_std(run: Run) -> float:
+    """Std of the last 100 episodes' returns."""
+    return float(np.std(run.returns[-100:]))
+
+
+def shortfall_after_solving(run: Run, top: float = 500.0) -> float:
+    """Mean of (top - return) over the episodes after the first that reached `top`: how deep
+    and how often the run dips once it has balanced for a whole episode (top if it never did)."""
+    reached = np.flatnonzero(run.returns >= top)
+    if not len(reached):
+        return top
+    later = run.returns[reached[0] + 1:]
+    return float(np.mean(top - later)) if len(later) else 0.0
+
+
+def late_slope(episodes: int = 200) -> Callable[[Run], float]:
+    """Least-squares slope of the return over the last `episodes` episodes, per 100 episodes."""
+    def slope(run: Run) -> float:
+        y = run.returns[-episodes:]
+        return float(np.polyfit(np.arange(len(y)), y, 1)[0] * 100)
+    return slope
+
+
+def mean_curve_peak(runs: list[Run], window: int = 100) -> float:
+    """The highest point of the seeds' mean 100-episode average, episode by episode (up to the
+    shortest seed): the curve the report plots, reduced to its peak."""
+    length = min(len(run.returns) for run in runs)
+    return float(np.max(np.mean([trailing_mean(run.returns[:length], window) for run in runs], axis=0)))
+
+
+# --- tests -------------------------------------------------------------------------------------
+
+
+def mean_std(values: list[float]) -> str:
+    return f"{np.mean(values):.1f} +/- {np.std(values, ddof=1) if len(values) > 1 else 0.0:.1f}"
+
+
+def against_best(values: list[float], best: list[float], direction: int, what: str) -> tuple[str, str]:
+    """(verdict, why) for 'the variation's metric is lower (direction -1) / higher (+1) than the best's'."""
+    d = float(np.mean(values) - np.mean(best))
+    se = float(np.sqrt(np.var(values, ddof=1) / len(values) + np.var(best, ddof=1) / len(best))) \
+        if len(values) > 1 and len(best) > 1 else float("nan")
+    why = (f"{what}: {mean_std(values)} against the best setting's {mean_std(best)} "
+           f"(seeds {len(values)} and {len(best)}); difference {d:+.1f}, standard error {se:.1f}")
+    return decide(direction * d, se), why
+
+
+def against_zero(values: list[float], direction: int, what: str) -> tuple[str, str]:
+    """(verdict, why) for 'the metric is below (direction -1) / above (+1) zero'."""
+    m = float(np.mean(values))
+    se = float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
+    return decide(direction * m, se), f"{what}: {mean_std(values)} over {len(values)} seeds, standard error {se:.1f}"
+
+
+def decide(signed_difference: float, se: float) -> str:
+    if not np.isfinite(se):
+        return "inconclusive"
+    if signed_difference > se:
+        return "reproduced"
+    if signed_difference < -se:
+        return "not reproduced"
+    return "inconclusive"
+
+
+def in_range(value: float, low: float, high: float, what: str) -> tuple[str, str]:
+    verdict = "reproduced" if low <= value <= high else "not reproduced"
+    return verdict, f"{what}: {value:.1f} (the claim holds within [{low:g}, {high:g}])"
+
+
+def wider_spread(values: list[float], best: list[float], what: str) -> tuple[str, str]:
+    ratio = float(np.std(values, ddof=1) / max(np.std(best, ddof=1), 1e-9))
+    verdict = "reproduced" if ratio >= 1.5 else "not reproduced" if ratio <= 1 / 1.5 else "inconclusive"
+    return verdict, (f"std over seeds of {what}: {np.std(values, ddof=1):.1f} against the best setting's "
+                     f"{np.std(best, ddof=1):.1f} ({ratio:.2f}x; 1.5x or more reproduces, 1/1.5x or less refutes)")
+
+
+# --- the claims --------------------------------------------------------------------------------
+
+
+@dataclass
+class Claim:
+    """A sentence of the report about `preset` (beside `best`, where it compares), and how it is decided."""
+
+    script: str
+    preset: str
+    text: str
+    decide: Callable[[list[Run], list[Run] | None], tuple[str, str]]
+    best: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def compare(metric: Callable[[Run], float], direction: int, what: str):
+    return lambda runs, best: against_best([metric(r) for r in runs], [metric(r) for r in best], direction, what)
+
+
+def never_reaches(level: float):
+    def test(runs: list[Run], best: list[Run]) -> tuple[str, str]:
+        peak, best_peak = mean_curve_peak(runs), mean_curve_peak(best)
+        why = f"peak of the seeds' mean 100-episode average: {peak:.1f}; the best setting's: {best_peak:.1f}"
+        if peak >= level:
+            return "not reproduced", why
+        return ("reproduced", why) if best_peak >= level else ("inconclusive", why + f" (neither reaches {level:g})")
+    return test
+
+
+CLAIMS = [
+    Claim("ddqn", "cartpole", "the dips shrink over the 500 episodes ((mean - std) trends upwards)",
+          lambda runs, _: against_zero([episodes_mean(401, 500)(r) - episodes_mean(201, 300)(r) for r in runs], +1,
+                                       "mean return of episodes 401-500 minus that of episodes 201-300")),
+    Claim("ddqn", "cartpole-buffer-3000", "capacity 3000: the dips are even larger than with 1000",
+          compare(shortfall_after_solving, +1, "mean shortfall from 500 after the first 500-step episode"),
+          best="cartpole"),
+    Claim("ddqn", "cartpole-buffer-500", "capacity 500: worse performance towards the end of the 500 episodes",
+          compare(episodes_mean(401, 500), -1, "mean return of episodes 401-500"), best="cartpole"),
+    Claim("ddqn", "cartpole-train-freq-10", "f=10: after about episode 380 a very tight convergence, minimal deviations",
+          compare(episodes_std(381, 500), -1, "each seed's std of the returns of episodes 381-500"), best="cartpole"),
+    Claim("ddqn", "cartpole-train-freq-10", "f=10: judged by the last 120 episodes, the best performance",
+          compare(episodes_mean(381, 500), +1, "mean return of episodes 381-500"), best="cartpole"),
+    Claim("ddqn", "lunarlander", "from -200 to barely touching an average of 200",
+          lambda runs, _: in_range(mean_curve_peak(runs), 170, 250, "peak of the seeds' mean 100-episode average")),
+    Claim("ddqn", "lunarlander-buffer-5000", "capacity 5000: never reaches 200", never_reaches(200), best="lunarlander"),
+    Claim("ddqn", "lunarlander-buffer-1000", "capacity 1000: poor performance, hovering above and below 0",
+          lambda runs, _: in_range(float(np.mean([final_return(r) for r in runs])), -50, 50,
+                                   "mean over seeds of the final return (last 100 episodes)")),
+    Claim("ddqn", "lunarlander-train-freq-12", "f=12: worse overall performance",
+          compare(episodes_mean(1, 1000), -1, "mean return of all 1000 episodes"), best="lunarlander"),
+    Claim("ddqn", "lunarlander-train-freq-12", "f=12: trended downwards in the last 200 episodes",
+          lambda runs, _: against_zero([late_slope(200)(r) for r in runs], -1,
+                                       "slope of the return over the last 200 episodes, per 100 episodes")),
+    Claim("ppo", "lunarlander", "the best setting converges close to 200",
+          lambda runs, _: in_range(float(np.mean([final_return(r) for r in runs])), 150, 250,
+                                   "mean over seeds of the final return (last 100 episodes)")),
+    Claim("ppo", "lunarlander-epochs-5", "K=5 converges close to 100 instead of 200 (higher K learns better)",
+          compare(final_return, -1, "final return (last 100 episodes)"), best="lunarlander"),
+    Claim("ppo", "lunarlander-epochs-5", "higher K is more stable: K=5 varies more",
+          compare(last_episodes_std, +1, "each seed's std of its last 100 episodes' returns"), best="lunarlander"),
+    Claim("ppo", "lunarlander-update-150", "updating every 150 steps is too frequent and jeopardises the final performance",
+          compare(final_return, -1, "final return (last 100 episodes)"), best="lunarlander"),
+    Claim("ppo", "lunarlander-update-6000", "updating every 6000 steps: a lower final mean",
+          compare(final_return, -1, "final return (last 100 episodes)"), best="lunarlander"),
+    Claim("ppo", "lunarlander-update-6000", "updating every 6000 steps: a higher variance",
+          lambda runs, best: wider_spread([final_return(r) for r in runs], [final_return(r) for r in best],
+                                          "the final return"), best="lunarlander"),
+    Claim("ppo", "lunarlander-actor-lr-3e-3", "an actor lr of 3e-3, above the critic's 1e-3, is not beneficial",
+          compare(final_return, -1, "final return (last 100 episodes)"), best="lunarlander"),
+    Claim("ppo_continuous", "bipedalwalker-epochs-10", "K=10 learns slower and less stably than K=80",
+          compare(final_return, -1, "final return (last 100 episodes)"), best="bipedalwalker"),
+    Claim("ppo_continuous", "bipedalwalker-update-1500", "updating every 1500 steps never ends up learning",
+          lambda runs, _: against_zero([final_return(r) for r in runs], -1, "final return (last 100 episodes)")),
+    Claim("ppo_continuous", "bipedalwalker-update-30000", "updating every 30000 steps learns, but much slower",
+          compare(final_return, -1, "final return at the same step budget"), best="bipedalwalker"),
+    Claim("ppo_continuous", "bipedalwalker-actor-lr-3e-3", "an actor lr of 3e-3, above the critic's 1e-3, is not beneficial",
+          compare(final_return, -1, "final return (last 100 episodes)"), best="bipedalwalker"),
+]
+
+
+def judge(claims: list[Claim], runs: dict[tuple[str, str], list[Run]]) -> list[dict]:
+    """One row per claim: verdict and why, or 'not run' where a preset it needs is missing."""
+    rows = []
+    for claim in claims:
+        needed = [(claim.script, claim.preset)] + ([(claim.script, claim.best)] if claim.best else [])
+        missing = [f"{s}:{p}" for s, p in needed if not runs.get((s, p))]
+        if missing:
+            verdict, why = "not run", f"no finished runs of {', '.join(missing)} yet"
+        else:
+            best = runs[(claim.script, claim.best)] if claim.best else None
+            verdict, why = claim.decide(runs[(claim.script, claim.preset)], best)
+        rows.append({"script": claim.script, "preset": claim.preset, "best": claim.best, "claim": claim.text,
+                     "verdict": verdict, "why": why})
+    return rows
+
+
+BEGIN, END = "<!-- claims.py: begin -->", "<!-- claims.py: end -->"
+HEADER = """# Reproducing the report's study
+
+The report's claims beside what `benchmarks/reproduce.py` measured, decided by
+`benchmarks/claims.py` by the rules of its docstring. The figures are the PNGs of this folder
+(`benchmarks/plot.py`), the numbers per preset in `table.md`. Text outside the generated block
+below is kept when claims.py runs again.
+"""
+
+
+@dataclass
+class Config:
+    sweeps: list[str] = field(default_factory=lambda: ["report"])
+    """the sweeps to read (a preset found in two is taken from the first)"""
+    runs_root: str = "runs"
+    """the folder that holds the sweeps"""
+    output: str = os.path.join(REPORT_DIR, "REPRODUCTION.md")
+    """the Markdown file; only the block between its claims.py markers is rewritten"""
+
+
+def render(rows: list[dict]) -> str:
+    """The generated block: a table row per claim and the count of each verdict."""
+    counts = {v: sum(r["verdict"] == v for r in rows) for v in ("reproduced", "not reproduced", "inconclusive", "not run")}
+    lines = [BEGIN, "| # | script | preset | the report's claim | verdict | what we measured |", "|-|-|-|-|-|-|"]
+    for i, r in enumerate(rows, 1):
+        preset = f"`{r['preset']}`" + (f" vs `{r['best']}`" if r["best"] else "")
+        lines.append(f"| {i} | {r['script']} | {preset} | {r['claim']} | **{r['verdict']}** | {r['why']} |")
+    lines += ["", "Verdicts: " + ", ".join(f"{n} {v}" for v, n in counts.items()) + ".", END]
+    return "\n".join(lines) + "\n"
+
+
+def write_block(path: str, block: str) -> None:
+    """Put `block` between the file's markers, or write a new file of the header and the block."""
+    text = open(path).read() if os.path.exists(path) else ""
+    if BEGIN in text and END in text:
+        text = text[:text.index(BEGIN)] + block.rstrip("\n") + text[text.index(END) + len(END):]
+    else:
+        text = HEADER + "\n" + block
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(text)
+
+
+def main(config: Config) -> list[dict]:
+    runs: dict[tuple[str, str], list[Run]] = {}
+    for sweep in config.sweeps:
+        for key, seeds in load_sweep(config.runs_root, sweep).items():
+            runs.setdefault(key, seeds)
+    rows = judge(CLAIMS, runs)
+    write_block(config.output, render(rows))
+    for r in rows:
+        print(f"{r['verdict']:>15}  {r['script']}:{r['preset']}  {r['claim']}")
+    print(config.output)
+    return rows
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

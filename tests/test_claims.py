@@ -1,0 +1,83 @@
+"""benchmarks/claims.py: the per-seed metrics and the verdict tests on hand-built runs."""
+
+import numpy as np
+import pytest
+
+import claims
+from plot import Run
+
+
+def run(returns) -> Run:
+    returns = np.asarray(returns, dtype=np.float64)
+    return Run(returns=returns, steps=np.arange(1, len(returns) + 1) * 10, seconds=np.arange(len(returns), dtype=float))
+
+
+def test_metrics_on_hand_built_returns():
+    r = run(np.arange(1.0, 201.0))  # episode k returns k
+    assert claims.final_return(r) == np.mean(np.arange(101.0, 201.0))
+    assert claims.episodes_mean(1, 3)(r) == 2.0
+    assert claims.episodes_std(1, 3)(r) == pytest.approx(np.std([1.0, 2.0, 3.0]))
+    assert claims.late_slope(50)(r) == pytest.approx(100.0)  # +1 per episode
+    # reaches 500 at its 2nd episode, then 400 and 500: shortfalls 100 and 0
+    assert claims.shortfall_after_solving(run([20, 500, 400, 500])) == 50.0
+    assert claims.shortfall_after_solving(run([20, 30])) == 500.0  # never balanced a whole episode
+    # the mean curve over seeds of the 100-episode averages peaks where both seeds are high
+    assert claims.mean_curve_peak([run([0.0, 10.0]), run([20.0, 30.0, 99.0])], window=1) == 20.0
+
+
+@pytest.mark.parametrize("values, best, direction, verdict", [
+    ([1.0, 2.0, 3.0], [11.0, 12.0, 13.0], -1, "reproduced"),      # lower by 10, se 0.82
+    ([1.0, 2.0, 3.0], [11.0, 12.0, 13.0], +1, "not reproduced"),
+    ([1.0, 5.0, 9.0], [2.0, 6.0, 10.0], -1, "inconclusive"),       # lower by 1, se 3.3
+    ([1.0], [2.0], -1, "inconclusive"),                            # one seed: no standard error
+])
+def test_against_best_needs_a_difference_beyond_its_standard_error(values, best, direction, verdict):
+    found, why = claims.against_best(values, best, direction, "metric")
+    assert found == verdict
+    assert why.startswith("metric: ") and "difference" in why
+
+
+def test_against_zero_range_and_spread():
+    assert claims.against_zero([-3.0, -2.0, -4.0], -1, "slope")[0] == "reproduced"
+    assert claims.against_zero([-1.0, 1.0, 0.5], -1, "slope")[0] == "inconclusive"
+    assert claims.in_range(180.0, 170, 250, "peak")[0] == "reproduced"
+    assert claims.in_range(-20.0, 170, 250, "peak") == ("not reproduced", "peak: -20.0 (the claim holds within [170, 250])")
+    assert claims.wider_spread([0.0, 30.0], [0.0, 10.0], "x")[0] == "reproduced"
+    assert claims.wider_spread([0.0, 10.0], [0.0, 12.0], "x")[0] == "inconclusive"
+    assert claims.wider_spread([0.0, 5.0], [0.0, 10.0], "x")[0] == "not reproduced"
+
+
+def test_never_reaches_is_inconclusive_when_the_best_does_not_reach_either():
+    low, high = [run(np.full(150, 100.0))], [run(np.full(150, 250.0))]
+    assert claims.never_reaches(200)(low, high)[0] == "reproduced"
+    assert claims.never_reaches(200)(high, high)[0] == "not reproduced"
+    assert claims.never_reaches(200)(low, low)[0] == "inconclusive"
+
+
+def test_judge_marks_claims_without_runs_and_renders_every_claim():
+    runs = {("ddqn", "cartpole"): [run(np.full(500, 500.0)), run(np.full(500, 480.0))],
+            ("ddqn", "cartpole-buffer-500"): [run(np.r_[np.full(400, 500.0), np.full(100, 100.0)]),
+                                              run(np.r_[np.full(400, 500.0), np.full(100, 120.0)])]}
+    rows = claims.judge(claims.CLAIMS, runs)
+    assert len(rows) == len(claims.CLAIMS)
+    by_preset = {(r["preset"], r["claim"]): r["verdict"] for r in rows}
+    assert by_preset[("cartpole-buffer-500", "capacity 500: worse performance towards the end of the 500 episodes")] \
+        == "reproduced"
+    assert by_preset[("cartpole-buffer-3000", "capacity 3000: the dips are even larger than with 1000")] == "not run"
+    assert {r["verdict"] for r in rows if r["script"] != "ddqn"} == {"not run"}
+    block = claims.render(rows)
+    assert block.count("\n| ") == len(rows) + 1  # the header and a row per claim
+    assert "Verdicts: 1 reproduced, " in block
+
+
+def test_a_second_run_rewrites_only_the_generated_block(tmp_path):
+    path = str(tmp_path / "REPRODUCTION.md")
+    claims.write_block(path, claims.render([]))
+    assert open(path).read().startswith(claims.HEADER)
+    with open(path, "a") as f:
+        f.write("\nA note of ours.\n")
+    rows = [{"script": "ddqn", "preset": "cartpole", "best": None, "claim": "c", "verdict": "reproduced", "why": "w"}]
+    claims.write_block(path, claims.render(rows))
+    text = open(path).read()
+    assert text.startswith(claims.HEADER) and text.endswith("\nA note of ours.\n")
+    assert text.count(claims.BEGIN) == 1 and "| 1 | ddqn | `cartpole` | c | **reproduced** | w |" in text
