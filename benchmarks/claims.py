@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 import tyro
 
+from common import RUNS_DIR
 from plot import Run, load_sweep, trailing_mean
 
 REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
@@ -232,8 +233,8 @@ below is kept when claims.py runs again.
 class Config:
     sweeps: list[str] = field(default_factory=lambda: ["report"])
     """the sweeps to read (a preset found in two is taken from the first)"""
-    runs_root: str = "runs"
-    """the folder that holds the sweeps"""
+    runs_root: str = RUNS_DIR
+    """the folder that holds the sweeps (runs/ at the top of the repository)"""
     output: str = os.path.join(REPORT_DIR, "REPRODUCTION.md")
     """the Markdown file; only the block between its claims.py markers is rewritten"""
 

@@ -11,7 +11,9 @@ from types import ModuleType
 import numpy as np
 
 _fresh_count = itertools.count()
-SCRIPTS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "cleanrl_style")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPTS_DIR = os.path.join(ROOT, "cleanrl_style")
+RUNS_DIR = os.path.join(ROOT, "runs")  # the sweeps' home, wherever the benchmarks are started from
 
 
 def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) -> ModuleType:

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import SCRIPTS_DIR, load_script
+from common import RUNS_DIR, SCRIPTS_DIR, load_script
 
 RETURN_TAG = "charts/episodic_return"
 X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}
@@ -35,8 +35,8 @@ TITLES = {"ddqn": "DDQN", "ppo": "PPO", "ppo_continuous": "PPO (continuous)"}
 class Config:
     sweep: str = "report"
     """the sweep's name, as given to reproduce.py"""
-    runs_root: str = "runs"
-    """the folder that holds the sweeps"""
+    runs_root: str = RUNS_DIR
+    """the folder that holds the sweeps (runs/ at the top of the repository)"""
     output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
     """where the PNGs and the table go"""
     smooth: int = 20

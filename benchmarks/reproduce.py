@@ -29,7 +29,7 @@ from typing import Callable, Literal
 
 import tyro
 
-from common import SCRIPTS_DIR, load_script
+from common import RUNS_DIR, SCRIPTS_DIR, load_script
 
 SCRIPTS = ("ddqn", "ppo", "ppo_continuous")
 LOG_FILE = "log.txt"
@@ -73,8 +73,8 @@ class Config:
     """local: subprocesses on this machine; ray: one Ray task per run (pip install -e '.[ray]')"""
     ray_address: str | None = None
     """the Ray cluster to join ('auto', 'ray://head:10001'); none starts Ray on this machine"""
-    runs_root: str = "runs"
-    """the folder that holds the sweeps"""
+    runs_root: str = RUNS_DIR
+    """the folder that holds the sweeps (runs/ at the top of the repository)"""
     extra: str = ""
     """flags for every run, as one string after '=': --extra='--total-timesteps 20000'"""
     scripts_dir: str = SCRIPTS_DIR
