@@ -72,9 +72,10 @@ def late_slope(episodes: int = 200) -> Callable[[Run], float]:
 
 def mean_curve_peak(runs: list[Run], window: int = 100) -> float:
     """The highest point of the seeds' mean 100-episode average, episode by episode (up to the
-    shortest seed): the curve the report plots, reduced to its peak."""
+    shortest seed; from the 100th episode on, as the first ones are averages of a few)."""
     length = min(len(run.returns) for run in runs)
-    return float(np.max(np.mean([trailing_mean(run.returns[:length], window) for run in runs], axis=0)))
+    curve = np.mean([trailing_mean(run.returns[:length], window) for run in runs], axis=0)
+    return float(np.max(curve[window - 1:] if length >= window else curve))  # full windows only
 
 
 # --- tests -------------------------------------------------------------------------------------
@@ -152,6 +153,16 @@ def never_reaches(level: float):
     return test
 
 
+def converges_tightly(runs: list[Run], best: list[Run], first: int, last: int, near: float = 450.0):
+    """Less spread than the best setting over episodes first..last, and there near the top: a
+    run that never learned is tight too, but not converged on the optimal policy."""
+    level = float(np.mean([episodes_mean(first, last)(r) for r in runs]))
+    verdict, why = compare(episodes_std(first, last), -1, f"each seed's std of the returns of episodes {first}-{last}")(runs, best)
+    if level < near:
+        return "not reproduced", f"mean return of episodes {first}-{last}: {level:.1f}, not near 500; " + why
+    return verdict, why
+
+
 CLAIMS = [
     Claim("ddqn", "cartpole", "the dips shrink over the 500 episodes ((mean - std) trends upwards)",
           lambda runs, _: against_zero([episodes_mean(401, 500)(r) - episodes_mean(201, 300)(r) for r in runs], +1,
@@ -161,8 +172,9 @@ CLAIMS = [
           best="cartpole"),
     Claim("ddqn", "cartpole-buffer-500", "capacity 500: worse performance towards the end of the 500 episodes",
           compare(episodes_mean(401, 500), -1, "mean return of episodes 401-500"), best="cartpole"),
-    Claim("ddqn", "cartpole-train-freq-10", "f=10: after about episode 380 a very tight convergence, minimal deviations",
-          compare(episodes_std(381, 500), -1, "each seed's std of the returns of episodes 381-500"), best="cartpole"),
+    Claim("ddqn", "cartpole-train-freq-10",
+          "f=10: after about episode 380 a very tight convergence on the optimal policy, minimal deviations",
+          lambda runs, best: converges_tightly(runs, best, 381, 500), best="cartpole"),
     Claim("ddqn", "cartpole-train-freq-10", "f=10: judged by the last 120 episodes, the best performance",
           compare(episodes_mean(381, 500), +1, "mean return of episodes 381-500"), best="cartpole"),
     Claim("ddqn", "lunarlander", "from -200 to barely touching an average of 200",

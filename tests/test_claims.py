@@ -23,6 +23,8 @@ def test_metrics_on_hand_built_returns():
     assert claims.shortfall_after_solving(run([20, 30])) == 500.0  # never balanced a whole episode
     # the mean curve over seeds of the 100-episode averages peaks where both seeds are high
     assert claims.mean_curve_peak([run([0.0, 10.0]), run([20.0, 30.0, 99.0])], window=1) == 20.0
+    # with a window of 2 the first point (an average of one episode) does not count
+    assert claims.mean_curve_peak([run([90.0, 0.0, 10.0]), run([90.0, 20.0, 30.0])], window=2) == 50.0  # (45 + 55) / 2
 
 
 @pytest.mark.parametrize("values, best, direction, verdict", [
@@ -52,6 +54,14 @@ def test_never_reaches_is_inconclusive_when_the_best_does_not_reach_either():
     assert claims.never_reaches(200)(low, high)[0] == "reproduced"
     assert claims.never_reaches(200)(high, high)[0] == "not reproduced"
     assert claims.never_reaches(200)(low, low)[0] == "inconclusive"
+
+
+def test_a_tight_spread_far_from_500_is_no_convergence():
+    flat_low = [run(np.full(500, 40.0) + i) for i in range(3)]          # no spread, never learned
+    noisy_top = [run(np.where(np.arange(500) % 2, 500.0, 300.0 + i)) for i in range(3)]
+    tight_top = [run(np.full(500, 495.0 + i)) for i in range(3)]
+    assert claims.converges_tightly(flat_low, noisy_top, 381, 500)[0] == "not reproduced"
+    assert claims.converges_tightly(tight_top, noisy_top, 381, 500)[0] == "reproduced"
 
 
 def test_judge_marks_claims_without_runs_and_renders_every_claim():
