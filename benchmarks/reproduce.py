@@ -276,7 +276,10 @@ class Display:
         self.last_line, self.last_print = "", 0.0
 
     def estimate(self, job: Job) -> float | None:
-        durations = self.seconds.get(f"{job.script}:{job.preset}") or [s for v in self.seconds.values() for s in v]
+        """The mean seconds of the preset's finished runs, else of the script's, else of any."""
+        durations = (self.seconds.get(f"{job.script}:{job.preset}")
+                     or [s for key, v in self.seconds.items() if key.startswith(f"{job.script}:") for s in v]
+                     or [s for v in self.seconds.values() for s in v])
         return sum(durations) / len(durations) if durations else None
 
     def seconds_left(self, queued: list[Job], running: dict[Job, float]) -> float | None:

@@ -212,3 +212,16 @@ def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_
     (run,) = [p for p in job_dir.iterdir() if p.is_dir()]
     assert glob.glob(str(run / "events.out.tfevents.*")) and not (run / "completed.json").exists()
     assert "interrupted at step" in (job_dir / reproduce.LOG_FILE).read_text()
+
+
+def test_the_time_left_comes_from_the_preset_then_the_script_then_any_run(tmp_path):
+    jobs = reproduce.plan(tiny_config(tmp_path, presets=["ddqn:cartpole", "ppo:lunarlander", "ppo:cartpole"], seeds=1))
+    display = reproduce.Display(3, 0, 2, {"ddqn:cartpole": [10.0], "ppo:lunarlander": [300.0, 340.0]})
+    assert [display.estimate(job) for job in jobs] == [10.0, 320.0, 320.0]
+    display = reproduce.Display(3, 0, 2, {"ddqn:cartpole": [10.0]})
+    assert display.estimate(jobs[2]) == 10.0
+    # 2 slots: (320 + 320 queued, 10 running for 0 s) shared by two
+    display = reproduce.Display(3, 0, 2, {"ddqn:cartpole": [10.0], "ppo:lunarlander": [300.0, 340.0]})
+    left = display.seconds_left(jobs[1:], {jobs[0]: reproduce.time.perf_counter()})
+    assert left == pytest.approx((10 + 320 + 320) / 2, abs=0.1)
+    assert reproduce.Display(3, 0, 2, {}).seconds_left(jobs, {}) is None
