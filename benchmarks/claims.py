@@ -82,7 +82,8 @@ def mean_curve_peak(runs: list[Run], window: int = 100) -> float:
 
 
 def mean_std(values: list[float]) -> str:
-    return f"{np.mean(values):.1f} +/- {np.std(values, ddof=1) if len(values) > 1 else 0.0:.1f}"
+    """Mean +/- std over seeds, the std as table.md gives it (the standard errors use n - 1)."""
+    return f"{np.mean(values):.1f} +/- {np.std(values):.1f}"
 
 
 def against_best(values: list[float], best: list[float], direction: int, what: str) -> tuple[str, str]:
@@ -118,10 +119,10 @@ def in_range(value: float, low: float, high: float, what: str) -> tuple[str, str
 
 
 def wider_spread(values: list[float], best: list[float], what: str) -> tuple[str, str]:
-    ratio = float(np.std(values, ddof=1) / max(np.std(best, ddof=1), 1e-9))
+    ratio = float(np.std(values) / max(np.std(best), 1e-9))
     verdict = "reproduced" if ratio >= 1.5 else "not reproduced" if ratio <= 1 / 1.5 else "inconclusive"
-    return verdict, (f"std over seeds of {what}: {np.std(values, ddof=1):.1f} against the best setting's "
-                     f"{np.std(best, ddof=1):.1f} ({ratio:.2f}x; 1.5x or more reproduces, 1/1.5x or less refutes)")
+    return verdict, (f"std over seeds of {what}: {np.std(values):.1f} against the best setting's "
+                     f"{np.std(best):.1f} ({ratio:.2f}x; 1.5x or more reproduces, 1/1.5x or less refutes)")
 
 
 # --- the claims --------------------------------------------------------------------------------
