@@ -24,7 +24,7 @@ import numpy as np
 import tyro
 
 from common import RUNS_DIR
-from plot import Run, load_sweep, trailing_mean
+from plot import Run, load_sweeps, trailing_mean
 
 REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
 
@@ -276,11 +276,7 @@ def write_block(path: str, block: str) -> None:
 
 
 def main(config: Config) -> list[dict]:
-    runs: dict[tuple[str, str], list[Run]] = {}
-    for sweep in config.sweeps:
-        for key, seeds in load_sweep(config.runs_root, sweep).items():
-            runs.setdefault(key, seeds)
-    rows = judge(CLAIMS, runs)
+    rows = judge(CLAIMS, load_sweeps(config.runs_root, config.sweeps))
     write_block(config.output, render(rows))
     for r in rows:
         print(f"{r['verdict']:>15}  {r['script']}:{r['preset']}  {r['claim']}")

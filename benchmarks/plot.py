@@ -1,6 +1,6 @@
 """Figures and a table of a sweep run by reproduce.py, from its TensorBoard event files.
 
-    python benchmarks/plot.py --sweep report      # -> benchmarks/results/report/
+    python benchmarks/plot.py --sweeps report report-bipedalwalker   # -> benchmarks/results/report/
 
 One PNG per figure of the report: the mean episodic return over seeds with a +/-1 std band,
 against the episode for DDQN (as the report plots it) and environment steps for PPO. A
@@ -33,8 +33,8 @@ TITLES = {"ddqn": "DDQN", "ppo": "PPO", "ppo_continuous": "PPO (continuous)"}
 
 @dataclass
 class Config:
-    sweep: str = "report"
-    """the sweep's name, as given to reproduce.py"""
+    sweeps: list[str] = field(default_factory=lambda: ["report"])
+    """the sweeps' names, as given to reproduce.py (a preset found in two is taken from the first)"""
     runs_root: str = RUNS_DIR
     """the folder that holds the sweeps (runs/ at the top of the repository)"""
     output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
@@ -240,10 +240,19 @@ def write_table(rows: list[dict], folder: str) -> list[str]:
     return [md_path, csv_path]
 
 
+def load_sweeps(runs_root: str, sweeps: list[str]) -> dict[tuple[str, str], list[Run]]:
+    """The finished runs of several sweeps; a preset in two comes from the first named."""
+    runs: dict[tuple[str, str], list[Run]] = {}
+    for sweep in sweeps:
+        for key, seeds in load_sweep(runs_root, sweep).items():
+            runs.setdefault(key, seeds)
+    return runs
+
+
 def main(config: Config) -> list[str]:
-    runs = load_sweep(config.runs_root, config.sweep)
+    runs = load_sweeps(config.runs_root, config.sweeps)
     if not runs:
-        print(f"plot.py: error: no finished runs under {os.path.join(config.runs_root, config.sweep)}", file=sys.stderr)
+        print(f"plot.py: error: no finished runs of {', '.join(config.sweeps)} under {config.runs_root}", file=sys.stderr)
         sys.exit(2)
     written = figures(runs, config) + write_table(table(runs, config), config.output)
     for path in written:

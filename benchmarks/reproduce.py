@@ -10,7 +10,7 @@ A run goes to <runs-root>/<sweep>/<script>/<preset>/seed-<k>/: the script's Tens
 folder and log.txt, its stdout and stderr. The scripts write completed.json into their run
 folder when they finish, so running the same command again skips finished runs and re-runs
 interrupted or failed ones. Failures are listed at the end with their logs' last lines.
-`python benchmarks/plot.py --sweep <sweep>` then draws the study's figures and table.
+`python benchmarks/plot.py --sweeps <sweep>` then draws the study's figures and table.
 """
 
 from __future__ import annotations

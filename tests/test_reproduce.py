@@ -86,7 +86,7 @@ def check_sweep_outputs(config, tmp_path):
         assert glob.glob(os.path.join(job_dir, run, "events.out.tfevents.*"))
         assert os.path.getsize(os.path.join(job_dir, reproduce.LOG_FILE)) > 0
     output = str(tmp_path / "figures")
-    written = plot.main(plot.Config(sweep=config.sweep, runs_root=config.runs_root, output=output))
+    written = plot.main(plot.Config(sweeps=[config.sweep], runs_root=config.runs_root, output=output))
     assert {os.path.basename(p) for p in written} == {"ddqn_cartpole.png", "ddqn_cartpole-buffer-500.png",
                                                       "table.md", "table.csv"}
     assert all(os.path.getsize(p) > 0 for p in written)
@@ -178,7 +178,7 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
     assert grid[0] == 10 and grid[-1] == 600  # the later start, the earlier end
     np.testing.assert_allclose(mean, (np.interp(grid, first.steps, first.returns) + 10) / 2)
 
-    rows = plot.table(runs, plot.Config(sweep="hand", runs_root=str(tmp_path / "runs")))
+    rows = plot.table(runs, plot.Config(sweeps=["hand"], runs_root=str(tmp_path / "runs")))
     assert rows == [{"script": "ddqn", "preset": "cartpole", "env_id": "CartPole-v1", "seeds": 2,
                      "final_return_mean": round((99.5 + 10) / 2, 1), "final_return_std": round((99.5 - 10) / 2, 1),
                      "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5}]
