@@ -24,17 +24,12 @@ import numpy as np
 import tyro
 
 from common import RUNS_DIR
-from plot import Run, load_sweeps, trailing_mean
+from plot import Run, final_return, load_sweeps, trailing_mean
 
 REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
 
 
 # --- per-seed metrics --------------------------------------------------------------------------
-
-
-def final_return(run: Run) -> float:
-    """Mean return of the last 100 episodes."""
-    return float(np.mean(run.returns[-100:]))
 
 
 def episodes_mean(first: int, last: int) -> Callable[[Run], float]:

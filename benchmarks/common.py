@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import itertools
 import os
@@ -29,6 +30,12 @@ def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) ->
     sys.modules[module_name] = module
     spec.loader.exec_module(module)
     return module
+
+
+@functools.lru_cache(maxsize=None)
+def script_presets(name: str, directory: str = SCRIPTS_DIR) -> dict:
+    """The PRESETS of <directory>/<name>.py, {preset: (description, Args)}, imported once."""
+    return load_script(name, fresh=True, directory=directory).PRESETS
 
 
 def seconds_to_reach(returns: list[float], seconds: list[float], threshold: float, window: int = 100) -> float | None:

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import RUNS_DIR, SCRIPTS_DIR, load_script
+from common import RUNS_DIR, SCRIPTS_DIR, script_presets
 
 RETURN_TAG = "charts/episodic_return"
 X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}
@@ -160,7 +160,7 @@ def figures(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[str]
     written = []
     scripts = sorted({script for script, _ in runs})
     for script in scripts:
-        presets = load_script(script, fresh=True, directory=config.scripts_dir).PRESETS
+        presets = script_presets(script, config.scripts_dir)
         mine = [preset for s, preset in runs if s == script]
         x = X_BY_SCRIPT[script]
         for preset in mine:
@@ -212,7 +212,7 @@ def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
     for (script, preset), seeds in sorted(runs.items()):
         finals = [final_return(run, config.final_window) for run in seeds]
         seconds = [run.summary.get("seconds", float("nan")) for run in seeds]
-        env_id = load_script(script, fresh=True, directory=config.scripts_dir).PRESETS[preset][1].env_id
+        env_id = script_presets(script, config.scripts_dir)[preset][1].env_id
         rows.append({
             "script": script, "preset": preset, "env_id": env_id, "seeds": len(seeds),
             "final_return_mean": round(float(np.mean(finals)), 1), "final_return_std": round(float(np.std(finals)), 1),

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import glob
+import json
 import os
 import shlex
 import shutil
@@ -29,7 +30,7 @@ from typing import Callable, Literal
 
 import tyro
 
-from common import RUNS_DIR, SCRIPTS_DIR, load_script
+from common import RUNS_DIR, SCRIPTS_DIR, load_script, script_presets
 
 SCRIPTS = ("ddqn", "ppo", "ppo_continuous")
 LOG_FILE = "log.txt"
@@ -37,12 +38,7 @@ LOG_FILE = "log.txt"
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
-def script_presets(script: str, scripts_dir: str = SCRIPTS_DIR) -> dict:
-    """The PRESETS of scripts_dir/<script>.py: {name: (description, Args)}."""
-    return load_script(script, fresh=True, directory=scripts_dir).PRESETS
-
-
-def is_report_preset(name: str, description: str) -> bool:
+def is_report_preset(description: str) -> bool:
     """The report's own settings; the rest are described as 'beyond the report'."""
     return not description.startswith("beyond the report")
 
@@ -52,7 +48,7 @@ def default_presets(fast: bool = False, scripts_dir: str = SCRIPTS_DIR) -> list[
     chosen = []
     for script in SCRIPTS:
         for name, (description, _) in script_presets(script, scripts_dir).items():
-            if is_report_preset(name, description) or (fast and name.endswith("-fast")):
+            if is_report_preset(description) or (fast and name.endswith("-fast")):
                 chosen.append(f"{script}:{name}")
     return chosen
 
@@ -310,8 +306,6 @@ class Display:
 
 def known_durations(jobs: list[Job]) -> dict[str, list[float]]:
     """Wall seconds of the sweep's finished runs per preset, as their completed.json says."""
-    import json
-
     seconds: dict[str, list[float]] = {}
     for job in jobs:
         for run in completed_runs(job.job_dir):

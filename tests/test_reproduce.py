@@ -201,9 +201,10 @@ def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_
     # a session of its own: the SIGINT reaches the sweep alone, which must pass it to its runs
     sweep = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     job_dir = runs_root / "long" / "ddqn" / "cartpole" / "seed-1"
+    log = job_dir / reproduce.LOG_FILE
     for _ in range(600):
-        if "step " in (job_dir / reproduce.LOG_FILE).read_text() if (job_dir / reproduce.LOG_FILE).exists() else False:
-            break  # the run is in its training loop
+        if log.exists() and "step " in log.read_text():
+            break  # the run prints progress lines once it is in its training loop
         time.sleep(0.1)
     sweep.send_signal(signal.SIGINT)
     _, err = sweep.communicate(timeout=120)
