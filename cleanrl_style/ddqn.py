@@ -182,6 +182,27 @@ PRESETS: dict[str, tuple[str, Args]] = {
             "total_timesteps": 300_000,
         },
     ),
+    # One change each to the report's LunarLander setting, to find what keeps it from learning
+    "lunarlander-end-e-0.05": _preset(
+        "beyond the report (diagnosis): the best LunarLander setting with epsilon kept at 0.05 or more",
+        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-end-e-0.05", "end_e": 0.05},
+    ),
+    "lunarlander-buffer-50000": _preset(
+        "beyond the report (diagnosis): the best LunarLander setting with a 50k replay memory",
+        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-buffer-50000", "buffer_size": 50_000},
+    ),
+    "lunarlander-hidden-256": _preset(
+        "beyond the report (diagnosis): the best LunarLander setting with 256 hidden units",
+        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-hidden-256", "hidden_size": 256},
+    ),
+    "lunarlander-lr-5e-4": _preset(
+        "beyond the report (diagnosis): the best LunarLander setting with a learning rate of 5e-4",
+        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-lr-5e-4", "learning_rate": 5e-4},
+    ),
+    "lunarlander-max-target": _preset(
+        "beyond the report (diagnosis): the best LunarLander setting with the pseudocode's max over the target network",
+        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-max-target", "double_q": False},
+    ),
 }
 DEFAULT_PRESET = "cartpole"
 

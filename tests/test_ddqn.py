@@ -180,6 +180,25 @@ REPORT_PRESETS = {
 }
 
 
+# each changes one field of the report's LunarLander setting
+DIAGNOSES = {
+    "lunarlander-end-e-0.05": {"end_e": 0.05},
+    "lunarlander-buffer-50000": {"buffer_size": 50_000},
+    "lunarlander-hidden-256": {"hidden_size": 256},
+    "lunarlander-lr-5e-4": {"learning_rate": 5e-4},
+    "lunarlander-max-target": {"double_q": False},
+}
+
+
+@pytest.mark.parametrize("preset", sorted(DIAGNOSES))
+def test_diagnosis_presets_change_one_field_of_the_lunarlander_setting(ddqn, preset):
+    args, best = ddqn.cli([preset]), ddqn.cli(["lunarlander"])
+    changed = {f.name: getattr(args, f.name) for f in dataclasses.fields(args)
+               if f.name != "exp_name" and getattr(args, f.name) != getattr(best, f.name)}
+    assert changed == DIAGNOSES[preset]
+    assert ddqn.PRESETS[preset][0].startswith("beyond the report")
+
+
 @pytest.mark.parametrize("preset", sorted(REPORT_PRESETS))
 def test_report_presets_parse_to_the_reports_values(ddqn, preset):
     args = ddqn.cli([preset])
@@ -187,7 +206,7 @@ def test_report_presets_parse_to_the_reports_values(ddqn, preset):
 
 
 def test_every_preset_is_known_and_valid(ddqn):
-    assert set(ddqn.PRESETS) == set(REPORT_PRESETS) | {"cartpole-fast", "lunarlander-fast"}
+    assert set(ddqn.PRESETS) == set(REPORT_PRESETS) | {"cartpole-fast", "lunarlander-fast"} | set(DIAGNOSES)
     for name, (description, args) in ddqn.PRESETS.items():
         ddqn.check_args(args)
         assert description and args.exp_name == f"ddqn-{name}"
