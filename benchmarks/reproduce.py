@@ -350,6 +350,10 @@ def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], obje
         print(f"\ninterrupted: {len(running)} running and {len(queued)} queued runs will run when the sweep runs again",
               file=sys.stderr)
         backend.close(cancel=True)
+    # runs end in whatever order the workers finish them; list them in the sweep's order
+    order = {job: index for index, job in enumerate(jobs)}
+    outcome["ran"].sort(key=order.__getitem__)
+    outcome["failed"].sort(key=lambda failure: order[failure[0]])
     return outcome
 
 

@@ -134,6 +134,7 @@ def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
     config = tiny_config(tmp_path, scripts_dir=str(scripts))
     outcome = reproduce.sweep(config, reproduce.plan(config))
     assert len(outcome["ran"]) == 2
+    # listed in the sweep's order, whichever of the two parallel runs failed first
     assert [(job.name, code) for job, code, _ in outcome["failed"]] == [("ddqn:cartpole-buffer-500 seed 1", 1),
                                                                         ("ddqn:cartpole-buffer-500 seed 2", 1)]
     assert outcome["failed"][0][2][-1] == "RuntimeError: replay memory on fire"
@@ -144,8 +145,36 @@ def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
     # fixed, the sweep runs the failed runs again and skips the finished ones
     shutil.copy(os.path.join(reproduce.SCRIPTS_DIR, "ddqn.py"), scripts / "ddqn.py")
     outcome = reproduce.sweep(config, reproduce.plan(config))
-    assert sorted(job.name for job in outcome["ran"]) == ["ddqn:cartpole-buffer-500 seed 1", "ddqn:cartpole-buffer-500 seed 2"]
+    assert [job.name for job in outcome["ran"]] == ["ddqn:cartpole-buffer-500 seed 1", "ddqn:cartpole-buffer-500 seed 2"]
     assert len(outcome["skipped"]) == 2 and not outcome["failed"]
+
+
+class LastFirstBackend:
+    """Every job at once, each ending (and failing) in the reverse of the order it started."""
+
+    def __init__(self, config):
+        self.slots, self.started = 100, []
+
+    def submit(self, job):
+        self.started.append(job)
+        return job
+
+    def wait(self, pending, timeout):
+        return [self.started.pop()]
+
+    def result(self, future):
+        return 1, 0.0
+
+    def close(self, cancel=False):
+        pass
+
+
+def test_failures_are_listed_in_the_sweeps_order_not_the_order_they_ended(tmp_path):
+    config = tiny_config(tmp_path)
+    jobs = reproduce.plan(config)
+    outcome = reproduce.sweep(config, jobs, make_backend=LastFirstBackend)
+    assert [job for job, _, _ in outcome["failed"]] == jobs
+    assert all(tail == ["(no log)"] for _, _, tail in outcome["failed"])
 
 
 def write_returns(run_dir, returns, steps):
