@@ -278,8 +278,10 @@ class Display:
                      or [s for v in self.seconds.values() for s in v])
         return sum(durations) / len(durations) if durations else None
 
-    def seconds_left(self, queued: list[Job], running: dict[Job, float]) -> float | None:
-        now, work = time.perf_counter(), 0.0
+    def seconds_left(self, queued: list[Job], running: dict[Job, float], now: float | None = None) -> float | None:
+        """Estimated seconds until every queued and running job is done (running: job -> its start
+        on `now`'s clock, perf_counter by default), or None where any job has no estimate."""
+        now, work = time.perf_counter() if now is None else now, 0.0
         for job in queued:
             estimate = self.estimate(job)
             if estimate is None:

@@ -250,8 +250,8 @@ def test_the_time_left_comes_from_the_preset_then_the_script_then_any_run(tmp_pa
     assert [display.estimate(job) for job in jobs] == [10.0, 320.0, 320.0]
     display = reproduce.Display(3, 0, 2, {"ddqn:cartpole": [10.0]})
     assert display.estimate(jobs[2]) == 10.0
-    # 2 slots: (320 + 320 queued, 10 running for 0 s) shared by two
+    # 2 slots: (320 + 320 queued, 10 - 4 left of the one running for 4 s) shared by two
     display = reproduce.Display(3, 0, 2, {"ddqn:cartpole": [10.0], "ppo:lunarlander": [300.0, 340.0]})
-    left = display.seconds_left(jobs[1:], {jobs[0]: reproduce.time.perf_counter()})
-    assert left == pytest.approx((10 + 320 + 320) / 2, abs=0.1)
+    assert display.seconds_left(jobs[1:], {jobs[0]: 100.0}, now=104.0) == (6 + 320 + 320) / 2
+    assert display.seconds_left(jobs[1:], {jobs[0]: 100.0}, now=150.0) == (0 + 320 + 320) / 2  # overdue: none left
     assert reproduce.Display(3, 0, 2, {}).seconds_left(jobs, {}) is None
