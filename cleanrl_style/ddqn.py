@@ -518,6 +518,19 @@ def evaluate(q_network: QNetwork, args: Args, device: torch.device) -> np.ndarra
     return np.array(returns)
 
 
+def best_recent_mean(returns: list[float], window: int = 100) -> tuple[float, int]:
+    """The best mean return over `window` consecutive episodes (over all of them while there are
+    fewer) and the 1-based number of the episode that closes the first such window; (nan, 0)
+    without episodes. A run can hold its best and then forget, so the last window alone hides it."""
+    if not returns:
+        return float("nan"), 0
+    window = min(window, len(returns))
+    sums = np.cumsum(np.insert(np.asarray(returns, dtype=np.float64), 0, 0.0))
+    means = (sums[window:] - sums[:-window]) / window
+    best = int(np.argmax(means))
+    return float(means[best]), best + window
+
+
 def mark_completed(run_dir: str, summary: dict) -> None:
     """Write the summary's plain values to `completed.json`, atomically and last: a sweep
     (benchmarks/reproduce.py) skips a run folder that has it and re-runs one that does not."""
@@ -574,6 +587,7 @@ def main(args: Args) -> dict:
     autoreset = np.zeros(args.num_envs, dtype=bool)
     all_returns: list[float] = []
     episode_seconds: list[float] = []  # wall time at each episode's end, for time-to-solve figures
+    episode_steps: list[int] = []  # the global step at each episode's end
     recent_returns: deque[float] = deque(maxlen=100)
     progress = Progress(args.total_episodes, args.total_timesteps)
     interrupted = False
@@ -607,6 +621,7 @@ def main(args: Args) -> dict:
                     ret, length = float(episode_returns[i]), int(episode_lengths[i])
                     all_returns.append(ret)
                     episode_seconds.append(time.perf_counter() - start_time)
+                    episode_steps.append(global_step)
                     recent_returns.append(ret)
                     writer.add_scalar("charts/episodic_return", ret, global_step)
                     writer.add_scalar("charts/episodic_length", length, global_step)
@@ -661,6 +676,7 @@ def main(args: Args) -> dict:
         print(f"eval: mean return {eval_returns.mean():.1f} +/- {eval_returns.std():.1f} over {len(eval_returns)} greedy episodes")
     writer.close()
 
+    best_return, best_episode = best_recent_mean(all_returns)
     summary = {
         "run_dir": run_dir,
         "global_step": global_step,
@@ -668,7 +684,11 @@ def main(args: Args) -> dict:
         "episodes": episodes_done,
         "episode_returns": all_returns,
         "episode_seconds": episode_seconds,
+        "episode_steps": episode_steps,
         "mean_recent_return": float(np.mean(recent_returns)) if recent_returns else float("nan"),
+        "best_recent_return": best_return,
+        "best_recent_return_episode": best_episode,
+        "best_recent_return_step": episode_steps[best_episode - 1] if best_episode else 0,
         "sps": sps,
         "seconds": time.perf_counter() - start_time,
         "interrupted": interrupted,
@@ -685,7 +705,9 @@ def main(args: Args) -> dict:
 if __name__ == "__main__":
     summary = main(cli())
     print(f"run folder: {summary['run_dir']}")
-    print(f"episodes {summary['episodes']}, steps {summary['global_step']}, "
-          f"mean return of the last 100 episodes {summary['mean_recent_return']:.1f}, SPS {summary['sps']}")
+    print(f"episodes {summary['episodes']}, steps {summary['global_step']}, SPS {summary['sps']}")
+    print(f"mean return of the last 100 episodes {summary['mean_recent_return']:.1f}; best 100-episode mean "
+          f"{summary['best_recent_return']:.1f}, reached at episode {summary['best_recent_return_episode']} "
+          f"(step {summary['best_recent_return_step']})")
     print(f"view it with: tensorboard --logdir {os.path.dirname(summary['run_dir'])}")
     sys.exit(130 if summary["interrupted"] else 0)

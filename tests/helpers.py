@@ -91,34 +91,49 @@ def assert_cli_error(script, argv: list[str], message: str, capsys) -> None:
     assert err.count("\n") == 1 and err.startswith(f"{prog}: error: ") and message in err, err
 
 
-def interrupt_run(name: str, argv: list[str], runs_dir, after_seconds: float = 4.0):
-    """Start a script, let it train `after_seconds` past creating its run folder, send SIGINT;
-    return (exit status, stdout, stderr, run folder)."""
+def interrupt_run(name: str, argv: list[str], runs_dir):
+    """Start a script, send SIGINT once it prints its first progress line (from inside the training
+    loop, after an episode or an update was logged), and return (exit status, stdout, stderr, run folder).
+    Waiting for the line rather than a fixed time keeps the test right on a slow or loaded machine."""
     import signal
-    import time
+    import threading
 
     process = subprocess.Popen(
         [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    deadline = time.time() + 60
-    while time.time() < deadline and not os.listdir(runs_dir):
-        time.sleep(0.2)
-    time.sleep(after_seconds)
-    process.send_signal(signal.SIGINT)
-    out, err = process.communicate(timeout=60)
+    watchdog = threading.Timer(300, process.kill)  # a run that never prints fails the test, never hangs it
+    watchdog.start()
+    seen = []
+    try:
+        for line in process.stdout:
+            seen.append(line)
+            if " mean return " in line:
+                break
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=60)
+    finally:
+        watchdog.cancel()
     (run_name,) = os.listdir(runs_dir)
-    return process.returncode, out, err, os.path.join(runs_dir, str(run_name))
+    return process.returncode, "".join(seen) + out, err, os.path.join(runs_dir, str(run_name))
 
 
 def assert_marked_completed(summary: dict) -> None:
     """A finished run's completed.json holds its summary's plain values (a sweep skips such runs)."""
     with open(os.path.join(summary["run_dir"], "completed.json")) as f:
         marked = json.load(f)
-    for key in ("run_dir", "global_step", "episodes", "sps"):
+    for key in ("run_dir", "global_step", "episodes", "sps", "mean_recent_return", "best_recent_return",
+                "best_recent_return_episode", "best_recent_return_step"):
         assert marked[key] == summary[key], key
     assert marked["interrupted"] is False
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json.partial"))
+
+
+def measured_seeds(case: str) -> dict[str, dict]:
+    """{seed: statistics} that benchmarks/learning_bars.py measured for a learning test's case
+    ('ddqn:cartpole', ...): the evidence its bars are set against."""
+    with open(os.path.join(ROOT, "benchmarks", "results", "learning_bars.json")) as f:
+        return json.load(f)[case]["seeds"]
 
 
 def assert_seed_determines_run(script, make_args, model_key: str) -> None:

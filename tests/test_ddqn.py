@@ -4,13 +4,14 @@ environment, the CLI, the TensorBoard file, interruption and one learning run.""
 import dataclasses
 import json
 import os
+import re
 
 import numpy as np
 import pytest
 import torch
 
 from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_marked_completed, assert_seed_determines_run,
-                     event_file, interrupt_run, read_events, run_script, scalar_tags, text_tags)
+                     interrupt_run, measured_seeds, read_events, run_script, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -116,6 +117,15 @@ def test_steps_crossed_counts_every_multiple_in_a_jump(ddqn):
     assert ddqn.steps_crossed(5, 5, 4) == 0  # a step of autoresets only
 
 
+def test_best_recent_mean_finds_the_first_best_window(ddqn):
+    assert ddqn.best_recent_mean([0.0, 10.0, 20.0, 30.0, 0.0], window=3) == (20.0, 4)  # 10, 20, 30
+    assert ddqn.best_recent_mean([5.0, 1.0, 5.0, 1.0, 5.0], window=2) == (3.0, 2)  # ties: the first window
+    assert ddqn.best_recent_mean([500.0] * 3 + [9.0] * 5, window=3) == (500.0, 3)  # held, then forgotten
+    assert ddqn.best_recent_mean([1.0, 4.0], window=100) == (2.5, 2)  # fewer than a window: all of them
+    mean, episode = ddqn.best_recent_mean([], window=100)
+    assert np.isnan(mean) and episode == 0
+
+
 # --- the loop on a hand-countable environment -----------------------------------------------
 
 
@@ -136,6 +146,9 @@ def test_autoreset_boundaries_match_a_hand_count(ddqn, tmp_path, vector_mode):
     summary = ddqn.main(counting_args(ddqn, tmp_path, vector_mode=vector_mode))
     assert summary["episode_returns"] == [6.0, 10.0, 6.0, 10.0, 6.0, 10.0]
     assert summary["global_step"] == 23
+    assert summary["episode_steps"] == [6, 7, 12, 15, 18, 23]
+    assert (summary["best_recent_return"], summary["best_recent_return_episode"],
+            summary["best_recent_return_step"]) == (8.0, 6, 23)
     obs, next_obs, rewards, terminations = stored_transitions(summary["replay_buffer"])
     assert len(obs) == 23
     np.testing.assert_array_equal(next_obs[:, :2], obs[:, :2])  # same env, same episode
@@ -316,24 +329,38 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     returncode, out, err, run_dir = interrupt_run("ddqn", ["cartpole", "--save-model", "--total-episodes", "100000"],
                                                   tmp_path)
     assert returncode == 130, err
-    assert "Traceback" not in err and "interrupted at step" in err
-    assert os.path.getsize(event_file(run_dir)) > 0
-    assert {"charts/episodic_return", "charts/SPS"} <= scalar_tags(run_dir)
+    assert "Traceback" not in err
+    episodes = int(re.search(r"interrupted at step \d+, episode (\d+)", err).group(1))
+    assert episodes >= 1  # the signal came from inside the training loop
+    logged = read_events(run_dir).Scalars("charts/episodic_return_by_episode")
+    assert [event.step for event in logged] == list(range(1, episodes + 1))  # every finished episode kept
     assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole.cleanrl_model"))
-    assert f"run folder: {run_dir}" in out
+    assert f"run folder: {run_dir}" in out and "best 100-episode mean" in out
     assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
 
 
 # --- learning -----------------------------------------------------------------------------------
 
 
-def test_cartpole_preset_learns(ddqn, tmp_path):
-    # Random play averages about 22 on CartPole. Over seeds 1-5 the full preset (500 episodes)
-    # ended with a last-100 mean of 276, 458, 434, 413 and 492 (benchmarks/results/
-    # ddqn_cartpole.md); seed 1, the lowest, is run here. The bar of 200 is 9x random play and
-    # below every seed, so a platform whose floating point takes this seed down another
-    # trajectory still passes unless learning is broken.
-    summary = ddqn.main(ddqn.cli(["cartpole", "--seed", "1", "--runs-dir", str(tmp_path)]))
+# A seed takes another trajectory on another CPU or BLAS build (near-equal Q-values, another
+# argmax), and the report's setting forgets after it learns (its own figure dips): on seeds 1-10
+# the last-100 mean ran from 126.4 to 500.0, so it decides nothing. Every one of those seeds held a
+# best 100-episode mean of 500.0, and 197 to 302 of its 500 episodes reached the 500-step limit
+# (benchmarks/results/learning_bars.md). Random play averages about 22 and never reaches 500.
+CARTPOLE_BEST_MEAN_BAR = 400
+CARTPOLE_FULL_EPISODES_BAR = 100
+
+
+def test_cartpole_bars_lie_below_every_measured_seed():
+    measured = measured_seeds("ddqn:cartpole")
+    assert len(measured) == 10
+    assert min(s["best_recent_return"] for s in measured.values()) >= CARTPOLE_BEST_MEAN_BAR
+    assert min(s["full_length_episodes"] for s in measured.values()) >= CARTPOLE_FULL_EPISODES_BAR
+
+
+def test_cartpole_preset_learns(ddqn, tmp_path, learning_seed):
+    summary = ddqn.main(ddqn.cli(["cartpole", "--seed", str(learning_seed), "--runs-dir", str(tmp_path)]))
     assert summary["episodes"] == 500
-    assert summary["mean_recent_return"] >= 200
-    assert max(summary["episode_returns"]) == 500  # it holds the pole for the whole time limit
+    full_length = sum(ret >= 500 for ret in summary["episode_returns"])
+    assert summary["best_recent_return"] >= CARTPOLE_BEST_MEAN_BAR, summary["best_recent_return"]
+    assert full_length >= CARTPOLE_FULL_EPISODES_BAR, full_length

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_marked_completed, assert_seed_determines_run,
-                     interrupt_run, read_events, scalar_tags, text_tags)
+                     interrupt_run, measured_seeds, read_events, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -106,6 +106,13 @@ def test_explained_variance(ppo):
     assert ppo.explained_variance(np.full(3, 2.0), np.array([1.0, 2.0, 3.0])) == 0.0
 
 
+def test_best_recent_mean_agrees_with_ddqn(ddqn, ppo, ppo_continuous):
+    returns = list(np.random.default_rng(0).normal(size=250))
+    for window in (1, 100, 300):
+        expected = ddqn.best_recent_mean(returns, window)
+        assert ppo.best_recent_mean(returns, window) == expected == ppo_continuous.best_recent_mean(returns, window)
+
+
 def test_numpy_policy_matches_the_torch_agent(ppo):
     torch.manual_seed(0)
     agent = ppo.Agent(3, 4, 8)
@@ -164,6 +171,9 @@ def test_autoreset_steps_are_no_transitions(ppo, tmp_path):
     summary = ppo.main(args)
     assert summary["updates"] == 2 and summary["global_step"] == 23
     assert summary["episode_returns"] == [6.0, 10.0, 6.0, 10.0, 6.0, 10.0]
+    assert summary["episode_steps"] == [6, 7, 12, 15, 18, 23]
+    assert (summary["best_recent_return"], summary["best_recent_return_episode"],
+            summary["best_recent_return_step"]) == (8.0, 6, 23)
 
 
 # --- presets and command line -------------------------------------------------------------------
@@ -270,11 +280,24 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
 # --- learning -----------------------------------------------------------------------------------
 
 
-def test_cartpole_learns(ppo, tmp_path):
-    # Random play averages about 22. The `cartpole` preset (the report's LunarLander setting on
-    # CartPole) reached, at the 100k steps run here, a last-100 mean of 423, 424 and 342 with
-    # seeds 1, 2, 3 (benchmarks/results/ppo_cartpole_100k.md). A bar of 250 is 11x random play
-    # and far enough below 423 that another platform's floating point still passes unless
-    # learning broke.
-    summary = ppo.main(ppo.cli(["cartpole", "--seed", "1", "--total-timesteps", "100000", "--runs-dir", str(tmp_path)]))
-    assert summary["mean_recent_return"] >= 250
+# The `cartpole` preset (the report's LunarLander setting on CartPole) at 100k steps, on seeds
+# 1-10: a best 100-episode mean of 432.8 to 483.6 and 66 to 140 episodes at the 500-step limit,
+# where the last-100 mean (382.2 to 475.8) depends more on where the run happens to stop
+# (benchmarks/results/learning_bars.md). Random play averages about 22 and never reaches 500.
+CARTPOLE_BEST_MEAN_BAR = 300
+CARTPOLE_FULL_EPISODES_BAR = 30
+
+
+def test_cartpole_bars_lie_below_every_measured_seed():
+    measured = measured_seeds("ppo:cartpole")
+    assert len(measured) == 10
+    assert min(s["best_recent_return"] for s in measured.values()) >= CARTPOLE_BEST_MEAN_BAR
+    assert min(s["full_length_episodes"] for s in measured.values()) >= CARTPOLE_FULL_EPISODES_BAR
+
+
+def test_cartpole_learns(ppo, tmp_path, learning_seed):
+    summary = ppo.main(ppo.cli(["cartpole", "--seed", str(learning_seed), "--total-timesteps", "100000",
+                                "--runs-dir", str(tmp_path)]))
+    full_length = sum(ret >= 500 for ret in summary["episode_returns"])
+    assert summary["best_recent_return"] >= CARTPOLE_BEST_MEAN_BAR, summary["best_recent_return"]
+    assert full_length >= CARTPOLE_FULL_EPISODES_BAR, full_length

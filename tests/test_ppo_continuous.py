@@ -190,8 +190,9 @@ def test_same_seed_same_returns(ppo_continuous, tmp_path):
 
 def test_ctrl_c_keeps_the_log(tmp_path):
     returncode, _, err, run_dir = interrupt_run("ppo_continuous", ["--env-id", "Pendulum-v1", "--save-model"],
-                                                tmp_path, after_seconds=3)
+                                                tmp_path)
     assert returncode == 130 and "Traceback" not in err, err
     assert os.path.getsize(os.path.join(run_dir, "ppo-bipedalwalker.cleanrl_model")) > 0
     assert "hyperparameters" in text_tags(run_dir)
+    assert "losses/policy_loss" in scalar_tags(run_dir)  # the update before the signal was kept
     assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
