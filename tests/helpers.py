@@ -91,6 +91,14 @@ def assert_cli_error(script, argv: list[str], message: str, capsys) -> None:
     assert err.count("\n") == 1 and err.startswith(f"{prog}: error: ") and message in err, err
 
 
+def default_sigint() -> None:
+    """For Popen's preexec_fn: a child started from a shell's background job inherits SIGINT
+    ignored, and Python then never raises KeyboardInterrupt; the tests' Ctrl-C needs the default."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupt_run(name: str, argv: list[str], runs_dir):
     """Start a script, send SIGINT once it prints its first progress line (from inside the training
     loop, after an episode or an update was logged), and return (exit status, stdout, stderr, run folder).
@@ -100,7 +108,7 @@ def interrupt_run(name: str, argv: list[str], runs_dir):
 
     process = subprocess.Popen(
         [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint,
     )
     watchdog = threading.Timer(300, process.kill)  # a run that never prints fails the test, never hangs it
     watchdog.start()

@@ -17,7 +17,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 import plot
 import reproduce
-from helpers import ROOT
+from helpers import ROOT, default_sigint
 
 TINY = ["ddqn:cartpole", "ddqn:cartpole-buffer-500"]
 TINY_FLAGS = "--total-timesteps 300"
@@ -228,7 +228,8 @@ def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_
                "ddqn:cartpole", "--seeds", "1", "--runs-root", str(runs_root),
                "--extra=--total-episodes 1000000 --total-timesteps 100000000"]
     # a session of its own: the SIGINT reaches the sweep alone, which must pass it to its runs
-    sweep = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    sweep = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                             preexec_fn=default_sigint)
     job_dir = runs_root / "long" / "ddqn" / "cartpole" / "seed-1"
     log = job_dir / reproduce.LOG_FILE
     for _ in range(600):
