@@ -34,7 +34,7 @@ def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) ->
 
 @functools.lru_cache(maxsize=None)
 def script_presets(name: str, directory: str = SCRIPTS_DIR) -> dict:
-    """The PRESETS of <directory>/<name>.py, {preset: (description, Args)}, imported once."""
+    """The PRESETS of <directory>/<name>.py, {name: Preset(description, args, from_report)}, imported once."""
     return load_script(name, fresh=True, directory=directory).PRESETS
 
 

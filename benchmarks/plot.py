@@ -166,13 +166,13 @@ def figures(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[str]
         for preset in mine:
             if preset.endswith("-fast"):
                 continue
-            args = presets[preset][1]
+            args = presets[preset].args
             best = best_of(preset, list(presets))
             fig, ax = plt.subplots(figsize=(7, 4.2))
             if best is not None:
                 if (script, best) in runs:
                     draw(ax, runs[(script, best)], x, config.smooth, f"{best} (best)", faint=True, color="gray")
-                title = f"{TITLES[script]} {args.env_id}: {describe(changes(args, presets[best][1]))}"
+                title = f"{TITLES[script]} {args.env_id}: {describe(changes(args, presets[best].args))}"
             else:
                 title = f"{TITLES[script]} {args.env_id}: the report's best setting"
             draw(ax, runs[(script, preset)], x, config.smooth, preset)
@@ -193,7 +193,7 @@ def figures(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[str]
                 ax.grid(alpha=0.3)
             axes[0].set_ylabel(f"episodic return (mean of {config.smooth}), mean +/- std")
             axes[0].legend(fontsize=8)
-            fig.suptitle(f"{TITLES[script]} {presets[preset][1].env_id}: {preset} beside the report's {best}", fontsize=10)
+            fig.suptitle(f"{TITLES[script]} {presets[preset].args.env_id}: {preset} beside the report's {best}", fontsize=10)
             written.append(save(fig, config.output, f"{script}_{preset}.png"))
         plt.close("all")
     return written
@@ -212,7 +212,7 @@ def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
     for (script, preset), seeds in sorted(runs.items()):
         finals = [final_return(run, config.final_window) for run in seeds]
         seconds = [run.summary.get("seconds", float("nan")) for run in seeds]
-        env_id = script_presets(script, config.scripts_dir)[preset][1].env_id
+        env_id = script_presets(script, config.scripts_dir)[preset].args.env_id
         rows.append({
             "script": script, "preset": preset, "env_id": env_id, "seeds": len(seeds),
             "final_return_mean": round(float(np.mean(finals)), 1), "final_return_std": round(float(np.std(finals)), 1),

@@ -38,17 +38,12 @@ LOG_FILE = "log.txt"
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
-def is_report_preset(description: str) -> bool:
-    """The report's own settings; the rest are described as 'beyond the report'."""
-    return not description.startswith("beyond the report")
-
-
 def default_presets(fast: bool = False, scripts_dir: str = SCRIPTS_DIR) -> list[str]:
     """Every report preset of the three scripts as 'script:preset', with the -fast ones if asked."""
     chosen = []
     for script in SCRIPTS:
-        for name, (description, _) in script_presets(script, scripts_dir).items():
-            if is_report_preset(description) or (fast and name.endswith("-fast")):
+        for name, preset in script_presets(script, scripts_dir).items():
+            if preset.from_report or (fast and name.endswith("-fast")):
                 chosen.append(f"{script}:{name}")
     return chosen
 

@@ -131,7 +131,7 @@ def parse_case(case: str) -> tuple[str, str]:
 
 def case_args(script, preset: str, mode: str, num_envs: int, runs_dir: str, quick: bool):
     """The preset's Args with this vector mode and size, or None where they cannot run."""
-    args = dataclasses.replace(script.PRESETS[preset][1], vector_mode=mode, num_envs=num_envs, runs_dir=runs_dir,
+    args = dataclasses.replace(script.PRESETS[preset].args, vector_mode=mode, num_envs=num_envs, runs_dir=runs_dir,
                                torch_threads=1, capture_video=False, save_model=False, eval_episodes=0)
     if quick and hasattr(args, "update_timesteps"):
         args = dataclasses.replace(args, update_timesteps=64 * num_envs, num_minibatches=min(args.num_minibatches, 4),
@@ -311,8 +311,8 @@ def main(config: Config) -> list[dict]:
                 rows.append(row)
                 print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
         if name == "ddqn":
-            full, bare = measure_ddqn_floor(script.PRESETS[preset][1], floor_iterations)
-            floors.append({"case": case, "batch_size": script.PRESETS[preset][1].batch_size,
+            full, bare = measure_ddqn_floor(script.PRESETS[preset].args, floor_iterations)
+            floors.append({"case": case, "batch_size": script.PRESETS[preset].args.batch_size,
                            "full_update_ms": round(full, 4), "bare_update_ms": round(bare, 4),
                            "ratio": round(full / bare, 3)})
             print(floors[-1], flush=True)

@@ -1,17 +1,14 @@
 """Double DQN on Gymnasium vector environments, as in the report's DDQN sections.
 
-Experience replay in a ring buffer, a target network synced every C environment steps,
-a gradient step every f environment steps, and an epsilon that decays exponentially at
-the end of every episode. By default the target is van Hasselt's Double DQN (the online
-network picks the next action, the target network evaluates it); `--no-double-q` gives
-the max over the target network, as the report's pseudocode writes it. Acting runs the
-Q-network's forward pass in numpy on views of its weights; the gradient steps run in torch.
+The report's estimator: y = r + gamma * (1 - terminated) * Q_target(s', argmax_a Q(s', a)), the
+MSE to Q(s, a) on replay batches, a gradient step every f environment steps, the target network
+synced every C steps, and an epsilon that decays exponentially at the end of every episode.
+`--no-double-q` takes the max over the target network, as the report's pseudocode writes it.
+Acting runs the Q-network in numpy on views of its weights; the gradient steps run in torch.
 
-Run a preset of the report (no preset means `cartpole`), overriding any field by flag:
-
-    python cleanrl_style/ddqn.py cartpole
+    python cleanrl_style/ddqn.py cartpole                     # a preset of the report (the default)
     python cleanrl_style/ddqn.py lunarlander --seed 3 --num-envs 4
-    python cleanrl_style/ddqn.py --help
+    python cleanrl_style/ddqn.py --help                       # every preset and flag
 
 Logs go to runs/{env_id}__{exp_name}__{seed}__{unix_time}/ for TensorBoard.
 """
@@ -99,196 +96,82 @@ class Args:
     """van Hasselt's target (online argmax, target evaluates); off: max over the target network"""
 
 
-def _preset(description: str, **fields) -> tuple[str, Args]:
-    return description, Args(**fields)
+@dataclass(frozen=True)
+class Preset:
+    """A setting: one line on what the report found with it (or what it adds beyond the report),
+    its Args, and whether it is one of the report's own settings."""
+
+    description: str
+    args: Args
+    from_report: bool = True
 
 
-_CARTPOLE = dict(exp_name="ddqn-cartpole")
-_LUNARLANDER = dict(
-    env_id="LunarLander-v3",
-    max_episode_steps=2000,
-    total_episodes=1000,
-    learning_rate=1e-4,
-    batch_size=64,
-    buffer_size=2000,
-    target_network_frequency=40,
-    train_frequency=4,
-    learning_starts=10_000,
-    epsilon_decay=0.99,
-)
+def named(presets: dict[str, Preset]) -> dict[str, Preset]:
+    """Each preset's runs are named after it: exp_name 'ddqn-<key>'."""
+    return {key: dataclasses.replace(preset, args=dataclasses.replace(preset.args, exp_name=f"ddqn-{key}"))
+            for key, preset in presets.items()}
 
-PRESETS: dict[str, tuple[str, Args]] = {
-    "cartpole": _preset(
+
+CARTPOLE = Args()  # the defaults are the report's best CartPole setting
+LUNARLANDER = Args(env_id="LunarLander-v3", max_episode_steps=2000, total_episodes=1000, learning_rate=1e-4,
+                   batch_size=64, buffer_size=2000, target_network_frequency=40, train_frequency=4,
+                   learning_starts=10_000, epsilon_decay=0.99)
+BEYOND = dict(from_report=False)
+
+PRESETS: dict[str, Preset] = named({
+    "cartpole": Preset(
         "report's best CartPole setting: learns to hold 500 steps, with dips that shrink over 500 episodes",
-        **_CARTPOLE,
-    ),
-    "cartpole-buffer-3000": _preset(
+        CARTPOLE),
+    "cartpole-buffer-3000": Preset(
         "capacity 3000: still reaches 500, but the dips grow larger (outdated transitions)",
-        **{**_CARTPOLE, "exp_name": "ddqn-cartpole-buffer-3000", "buffer_size": 3000},
-    ),
-    "cartpole-buffer-500": _preset(
+        dataclasses.replace(CARTPOLE, buffer_size=3000)),
+    "cartpole-buffer-500": Preset(
         "capacity 500: like the best setting, but worse towards the end (too little diversity)",
-        **{**_CARTPOLE, "exp_name": "ddqn-cartpole-buffer-500", "buffer_size": 500},
-    ),
-    "cartpole-train-freq-10": _preset(
+        dataclasses.replace(CARTPOLE, buffer_size=500)),
+    "cartpole-train-freq-10": Preset(
         "f=10: large variance until about episode 380, then a tight convergence (best late)",
-        **{**_CARTPOLE, "exp_name": "ddqn-cartpole-train-freq-10", "train_frequency": 10},
-    ),
-    "cartpole-fast": _preset(
+        dataclasses.replace(CARTPOLE, train_frequency=10)),
+    "cartpole-fast": Preset(
         "beyond the report: 8 envs, a gradient step of 64 every 16 env steps; reaches 475 about 4x sooner",
-        exp_name="ddqn-cartpole-fast",
-        num_envs=8,
-        learning_rate=2e-3,
-        batch_size=64,
-        buffer_size=5000,
-        target_network_frequency=40,
-        train_frequency=16,
-        total_episodes=100_000,
-        total_timesteps=150_000,
-    ),
-    "lunarlander": _preset(
+        Args(num_envs=8, learning_rate=2e-3, batch_size=64, buffer_size=5000, target_network_frequency=40,
+             train_frequency=16, total_episodes=100_000, total_timesteps=150_000),
+        **BEYOND),
+    "lunarlander": Preset(
         "report's best LunarLander setting: from -200 to barely touching an average of 200",
-        exp_name="ddqn-lunarlander",
-        **_LUNARLANDER,
-    ),
-    "lunarlander-buffer-5000": _preset(
+        LUNARLANDER),
+    "lunarlander-buffer-5000": Preset(
         "capacity 5000: wavers greatly and never reaches 200 (outdated transitions)",
-        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-buffer-5000", "buffer_size": 5000},
-    ),
-    "lunarlander-buffer-1000": _preset(
+        dataclasses.replace(LUNARLANDER, buffer_size=5000)),
+    "lunarlander-buffer-1000": Preset(
         "capacity 1000: larger variance, hovering around 0 (too little diversity)",
-        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-buffer-1000", "buffer_size": 1000},
-    ),
-    "lunarlander-train-freq-12": _preset(
+        dataclasses.replace(LUNARLANDER, buffer_size=1000)),
+    "lunarlander-train-freq-12": Preset(
         "f=12: similar variance, worse overall, trending down in the last 200 episodes",
-        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-train-freq-12", "train_frequency": 12},
-    ),
-    "lunarlander-fast": _preset(
+        dataclasses.replace(LUNARLANDER, train_frequency=12)),
+    "lunarlander-fast": Preset(
         "beyond the report: 8 envs, a wider network, a 50k buffer, batches of 128; reaches 200 in 300k steps",
-        **{
-            **_LUNARLANDER,
-            "exp_name": "ddqn-lunarlander-fast",
-            "num_envs": 8,
-            "hidden_size": 256,
-            "learning_rate": 5e-4,
-            "batch_size": 128,
-            "buffer_size": 50_000,
-            "target_network_frequency": 250,
-            "train_frequency": 4,
-            "learning_starts": 5000,
-            "epsilon_decay": 0.98,
-            "end_e": 0.05,
-            "total_episodes": 100_000,
-            "total_timesteps": 300_000,
-        },
-    ),
+        dataclasses.replace(LUNARLANDER, num_envs=8, hidden_size=256, learning_rate=5e-4, batch_size=128,
+                            buffer_size=50_000, target_network_frequency=250, train_frequency=4, learning_starts=5000,
+                            epsilon_decay=0.98, end_e=0.05, total_episodes=100_000, total_timesteps=300_000),
+        **BEYOND),
     # One change each to the report's LunarLander setting, to find what keeps it from learning
-    "lunarlander-end-e-0.05": _preset(
+    "lunarlander-end-e-0.05": Preset(
         "beyond the report (diagnosis): the best LunarLander setting with epsilon kept at 0.05 or more",
-        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-end-e-0.05", "end_e": 0.05},
-    ),
-    "lunarlander-buffer-50000": _preset(
+        dataclasses.replace(LUNARLANDER, end_e=0.05), **BEYOND),
+    "lunarlander-buffer-50000": Preset(
         "beyond the report (diagnosis): the best LunarLander setting with a 50k replay memory",
-        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-buffer-50000", "buffer_size": 50_000},
-    ),
-    "lunarlander-hidden-256": _preset(
+        dataclasses.replace(LUNARLANDER, buffer_size=50_000), **BEYOND),
+    "lunarlander-hidden-256": Preset(
         "beyond the report (diagnosis): the best LunarLander setting with 256 hidden units",
-        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-hidden-256", "hidden_size": 256},
-    ),
-    "lunarlander-lr-5e-4": _preset(
+        dataclasses.replace(LUNARLANDER, hidden_size=256), **BEYOND),
+    "lunarlander-lr-5e-4": Preset(
         "beyond the report (diagnosis): the best LunarLander setting with a learning rate of 5e-4",
-        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-lr-5e-4", "learning_rate": 5e-4},
-    ),
-    "lunarlander-max-target": _preset(
+        dataclasses.replace(LUNARLANDER, learning_rate=5e-4), **BEYOND),
+    "lunarlander-max-target": Preset(
         "beyond the report (diagnosis): the best LunarLander setting with the pseudocode's max over the target network",
-        **{**_LUNARLANDER, "exp_name": "ddqn-lunarlander-max-target", "double_q": False},
-    ),
-}
+        dataclasses.replace(LUNARLANDER, double_q=False), **BEYOND),
+})
 DEFAULT_PRESET = "cartpole"
-
-
-def cli(argv: list[str] | None = None) -> Args:
-    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    name = DEFAULT_PRESET
-    if argv and not argv[0].startswith("-"):
-        name = argv.pop(0)
-        if name not in PRESETS:
-            fail(f"unknown preset '{name}'; choose one of: {', '.join(PRESETS)}")
-    listing = "\n".join(f"  {key:<27} {description}" for key, (description, _) in PRESETS.items())
-    description = (
-        f"Double DQN. Usage: ddqn.py [PRESET] [FLAGS]; this is preset '{name}'.\n\n"
-        f"Presets (default '{DEFAULT_PRESET}'):\n{listing}"
-    )
-    args = tyro.cli(Args, default=PRESETS[name][1], args=argv, description=description, prog="ddqn.py")
-    try:
-        check_args(args)
-        check_env(args.env_id)
-        check_vector_mode(args)
-    except ValueError as error:
-        fail(str(error))
-    return args
-
-
-def fail(message: str) -> None:
-    print(f"ddqn.py: error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
-def check_args(args: Args) -> None:
-    """Raise ValueError, naming the flag, for hyperparameters that cannot train."""
-    positive = ["num_envs", "total_episodes", "total_timesteps", "max_episode_steps", "hidden_size",
-                "buffer_size", "batch_size", "target_network_frequency", "train_frequency", "torch_threads"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.batch_size > args.buffer_size:
-        raise ValueError(f"--batch-size ({args.batch_size}) cannot exceed --buffer-size ({args.buffer_size})")
-    if args.num_envs > args.buffer_size:
-        raise ValueError(f"--num-envs ({args.num_envs}) cannot exceed --buffer-size ({args.buffer_size})")
-    if not args.learning_rate > 0:
-        raise ValueError(f"--learning-rate must be positive, got {args.learning_rate}")
-    if not 0 <= args.gamma <= 1:
-        raise ValueError(f"--gamma must lie in [0, 1], got {args.gamma}")
-    for name in ["start_e", "end_e"]:
-        if not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(args, name)}")
-    if args.end_e > args.start_e:
-        raise ValueError(f"--end-e ({args.end_e}) cannot exceed --start-e ({args.start_e})")
-    if not 0 < args.epsilon_decay <= 1:
-        raise ValueError(f"--epsilon-decay must lie in (0, 1], got {args.epsilon_decay}")
-    if args.learning_starts < 0 or args.eval_episodes < 0:
-        raise ValueError("--learning-starts and --eval-episodes cannot be negative")
-
-
-def check_env(env_id: str) -> None:
-    """Raise ValueError unless env_id names a registered environment with discrete actions."""
-    if env_id not in gym.registry:
-        raise ValueError(f"unknown environment id '{env_id}' (not in gymnasium's registry)")
-    try:
-        env = gym.make(env_id)
-    except gym.error.Error as error:  # a registered env whose dependency is missing
-        raise ValueError(f"cannot make '{env_id}': {error}") from None
-    action_space = env.action_space
-    env.close()
-    if not isinstance(action_space, gym.spaces.Discrete):
-        raise ValueError(f"DDQN needs a discrete action space; '{env_id}' has {action_space}")
-
-
-def check_vector_mode(args: Args) -> None:
-    """Raise ValueError where the vector mode cannot run this env or these flags."""
-    if args.vector_mode in ("native", "envpool") and args.capture_video:
-        raise ValueError(f"--capture-video needs --vector-mode sync or async, not {args.vector_mode}")
-    if args.vector_mode == "native" and gym.spec(args.env_id).vector_entry_point is None:
-        raise ValueError(f"gymnasium has no native vector env for '{args.env_id}' (CartPole-v1 has one); "
-                         "use --vector-mode sync, async or envpool")
-    if args.vector_mode == "envpool":
-        try:
-            import envpool
-        except ImportError:
-            raise ValueError('--vector-mode envpool needs EnvPool: pip install -e ".[envpool]"') from None
-        if args.env_id not in envpool.list_all_envs():
-            raise ValueError(f"EnvPool has no '{args.env_id}'; use --vector-mode sync or async")
 
 
 def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool, run_dir: str):
@@ -469,6 +352,82 @@ def steps_crossed(before: int, after: int, every: int) -> int:
     return after // every - before // every
 
 
+def best_recent_mean(returns: list[float], window: int = 100) -> tuple[float, int]:
+    """The best mean return over `window` consecutive episodes (over all of them while there are
+    fewer) and the 1-based number of the episode that closes the first such window; (nan, 0)
+    without episodes. A run can hold its best and then forget, so the last window alone hides it."""
+    if not returns:
+        return float("nan"), 0
+    window = min(window, len(returns))
+    sums = np.cumsum(np.insert(np.asarray(returns, dtype=np.float64), 0, 0.0))
+    means = (sums[window:] - sums[:-window]) / window
+    best = int(np.argmax(means))
+    return float(means[best]), best + window
+
+
+class Episodes:
+    """Each env's running return and length, and every finished episode's return, global step and
+    wall second, written to TensorBoard as it ends."""
+
+    def __init__(self, num_envs: int, writer: SummaryWriter, start_time: float):
+        self.writer, self.start_time = writer, start_time
+        self.running_returns = np.zeros(num_envs)
+        self.running_lengths = np.zeros(num_envs, dtype=np.int64)
+        self.returns: list[float] = []
+        self.steps: list[int] = []  # the global step at each episode's end
+        self.seconds: list[float] = []  # wall seconds at each episode's end, for time-to-solve figures
+        self.recent: deque[float] = deque(maxlen=100)
+
+    def add(self, rewards: np.ndarray, real: np.ndarray) -> None:
+        self.running_returns += np.where(real, rewards, 0.0)
+        self.running_lengths += real
+
+    def end(self, dones: np.ndarray, global_step: int, limit: int) -> None:
+        """Count and log the episodes that `dones` ends, at most `limit` of them (the episode budget)."""
+        for i in np.flatnonzero(dones)[:limit]:
+            ret = float(self.running_returns[i])
+            self.returns.append(ret)
+            self.steps.append(global_step)
+            self.seconds.append(time.perf_counter() - self.start_time)
+            self.recent.append(ret)
+            self.writer.add_scalar("charts/episodic_return", ret, global_step)
+            self.writer.add_scalar("charts/episodic_length", int(self.running_lengths[i]), global_step)
+            self.writer.add_scalar("charts/episodic_return_by_episode", ret, len(self.returns))
+        self.running_returns[dones] = 0.0
+        self.running_lengths[dones] = 0
+
+    def recent_mean(self, empty: float = float("nan")) -> float:
+        return float(np.mean(self.recent)) if self.recent else empty
+
+
+class PhaseTimer:
+    """Wall seconds spent in the loop's phases, logged as shares of the time between two logs
+    (charts/time_env, charts/time_act, charts/time_update; the rest is storage, bookkeeping and
+    logging), so that a run says where its time goes. `with timer("env"): ...` times a phase."""
+
+    def __init__(self, *phases: str):
+        self.seconds = dict.fromkeys(phases, 0.0)
+        self.since = time.perf_counter()
+        self.phase = ""
+
+    def __call__(self, phase: str) -> PhaseTimer:
+        self.phase = phase
+        return self
+
+    def __enter__(self) -> None:
+        self.started = time.perf_counter()
+
+    def __exit__(self, *exc) -> None:
+        self.seconds[self.phase] += time.perf_counter() - self.started
+
+    def log(self, writer: SummaryWriter, global_step: int) -> None:
+        now = time.perf_counter()
+        for phase, seconds in self.seconds.items():
+            writer.add_scalar(f"charts/time_{phase}", seconds / max(now - self.since, 1e-9), global_step)
+            self.seconds[phase] = 0.0
+        self.since = now
+
+
 class Progress:
     """A tqdm bar on a terminal; elsewhere (logs, CI) a plain line every few seconds.
 
@@ -499,8 +458,9 @@ class Progress:
             self.bar.close()
 
 
-def evaluate(q_network: QNetwork, args: Args, device: torch.device) -> np.ndarray:
-    """Returns of `args.eval_episodes` greedy episodes on a fresh env seeded apart from training."""
+def evaluate(q_network: QNetwork, args: Args, device: torch.device, writer: SummaryWriter) -> list[float]:
+    """Returns of `args.eval_episodes` greedy (argmax) episodes on a fresh env seeded apart from
+    training, logged as eval/episodic_return and printed."""
     env = gym.make(args.env_id, max_episode_steps=args.max_episode_steps)
     returns = []
     obs, _ = env.reset(seed=args.seed + 100_000)
@@ -512,50 +472,65 @@ def evaluate(q_network: QNetwork, args: Args, device: torch.device) -> np.ndarra
             obs, reward, terminated, truncated, _ = env.step(action)
             episode_return += float(reward)
             done = terminated or truncated
+        writer.add_scalar("eval/episodic_return", episode_return, len(returns))
         returns.append(episode_return)
         obs, _ = env.reset()
     env.close()
-    return np.array(returns)
+    print(f"eval: mean return {np.mean(returns):.1f} +/- {np.std(returns):.1f} over {len(returns)} greedy episodes")
+    return returns
 
 
-def best_recent_mean(returns: list[float], window: int = 100) -> tuple[float, int]:
-    """The best mean return over `window` consecutive episodes (over all of them while there are
-    fewer) and the 1-based number of the episode that closes the first such window; (nan, 0)
-    without episodes. A run can hold its best and then forget, so the last window alone hides it."""
-    if not returns:
-        return float("nan"), 0
-    window = min(window, len(returns))
-    sums = np.cumsum(np.insert(np.asarray(returns, dtype=np.float64), 0, 0.0))
-    means = (sums[window:] - sums[:-window]) / window
-    best = int(np.argmax(means))
-    return float(means[best]), best + window
+def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
+    try:
+        envs.close(terminate=interrupted) if vector_mode == "async" else envs.close()
+    except Exception:  # workers that died with the interrupt cannot be closed politely
+        pass
+
+
+def run_summary(run_dir: str, episodes: Episodes, global_step: int, sps: int, start_time: float, **fields) -> dict:
+    """The run's plain values, which `main` returns and completed.json holds: steps, episodes and
+    their returns, the last and the best 100-episode means, SPS, seconds, and `fields`."""
+    best_return, best_episode = best_recent_mean(episodes.returns)
+    return {
+        "run_dir": run_dir,
+        "global_step": global_step,
+        "episodes": len(episodes.returns),
+        "episode_returns": episodes.returns,
+        "episode_seconds": episodes.seconds,
+        "episode_steps": episodes.steps,
+        "mean_recent_return": episodes.recent_mean(),
+        "best_recent_return": best_return,
+        "best_recent_return_episode": best_episode,
+        "best_recent_return_step": episodes.steps[best_episode - 1] if best_episode else 0,
+        "sps": sps,
+        "seconds": time.perf_counter() - start_time,
+        **fields,
+    }
 
 
 def mark_completed(run_dir: str, summary: dict) -> None:
-    """Write the summary's plain values to `completed.json`, atomically and last: a sweep
-    (benchmarks/reproduce.py) skips a run folder that has it and re-runs one that does not."""
-    fields = {key: value for key, value in summary.items() if isinstance(value, (bool, int, float, str))}
-    if summary.get("eval_returns") is not None:
-        fields["eval_returns"] = [float(x) for x in summary["eval_returns"]]
+    """Write the summary to `completed.json`, atomically and last: a sweep (benchmarks/reproduce.py)
+    skips a run folder that has it and re-runs one that does not."""
     partial = os.path.join(run_dir, "completed.json.partial")
     with open(partial, "w") as f:
-        json.dump(fields, f, indent=1)
+        json.dump(summary, f, indent=1)
     os.replace(partial, os.path.join(run_dir, "completed.json"))
 
 
 def main(args: Args) -> dict:
-    """Train; return a summary (run folder, steps, episodes, returns, SPS, interrupted)."""
+    """Train; return the run's summary (see `run_summary`), with the trained network and the
+    replay buffer under "objects"."""
     check_args(args)
     check_env(args.env_id)
     check_vector_mode(args)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
+    run_dir = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
     )
 
+    # --- set-up: seeding, the envs, the networks, the replay memory
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -569,7 +544,6 @@ def main(args: Args) -> dict:
     envs.action_space.seed(args.seed)
     obs_dim = int(np.prod(envs.single_observation_space.shape))
     n_actions = int(envs.single_action_space.n)
-
     q_network = QNetwork(obs_dim, n_actions, args.hidden_size).to(device)
     target_network = QNetwork(obs_dim, n_actions, args.hidden_size).to(device)
     target_network.load_state_dict(q_network.state_dict())
@@ -578,128 +552,172 @@ def main(args: Args) -> dict:
     rb = ReplayBuffer(args.buffer_size, obs_dim, args.seed)
     explore_rng = np.random.default_rng(args.seed + 1)
 
-    global_step = gradient_steps = episodes_done = 0
+    global_step = gradient_steps = 0
     epsilon = epsilon_at(0, args.start_e, args.end_e, args.epsilon_decay)
-    episode_returns = np.zeros(args.num_envs)
-    episode_lengths = np.zeros(args.num_envs, dtype=np.int64)
     # Envs whose previous step ended an episode: their next step() is gymnasium's autoreset,
     # which ignores the action and returns the first observation of a new episode.
     autoreset = np.zeros(args.num_envs, dtype=bool)
-    all_returns: list[float] = []
-    episode_seconds: list[float] = []  # wall time at each episode's end, for time-to-solve figures
-    episode_steps: list[int] = []  # the global step at each episode's end
-    recent_returns: deque[float] = deque(maxlen=100)
     progress = Progress(args.total_episodes, args.total_timesteps)
+    timer = PhaseTimer("env", "act", "update")
     interrupted = False
     start_time = time.perf_counter()
+    episodes = Episodes(args.num_envs, writer, start_time)
 
     obs, _ = envs.reset(seed=args.seed)
     try:
-        while episodes_done < args.total_episodes and global_step < args.total_timesteps:
-            explore = explore_rng.random(args.num_envs) < epsilon
-            if explore.all():
-                actions = envs.action_space.sample()
-            else:
-                actions = acting_q_network(obs).argmax(axis=1)
-                if explore.any():
-                    actions = np.where(explore, envs.action_space.sample(), actions)
+        while len(episodes.returns) < args.total_episodes and global_step < args.total_timesteps:
+            # --- act: epsilon-greedy, each env exploring on its own draw
+            with timer("act"):
+                explore = explore_rng.random(args.num_envs) < epsilon
+                if explore.all():
+                    actions = envs.action_space.sample()
+                else:
+                    actions = acting_q_network(obs).argmax(axis=1)
+                    if explore.any():
+                        actions = np.where(explore, envs.action_space.sample(), actions)
+            with timer("env"):
+                next_obs, rewards, terminations, truncations, _ = envs.step(actions)
 
-            next_obs, rewards, terminations, truncations, _ = envs.step(actions)
-
-            # An autoreset step is no transition: store and count only the real ones.
+            # --- store: an autoreset step is no transition, so only the real ones are stored and counted
             real = ~autoreset
             rb.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
             step_before, global_step = global_step, global_step + int(real.sum())
-            episode_returns += np.where(real, rewards, 0.0)
-            episode_lengths += real
-
+            episodes.add(rewards, real)
             dones = terminations | truncations
             if dones.any():
-                finished = np.flatnonzero(dones)[: args.total_episodes - episodes_done]
-                for i in finished:
-                    episodes_done += 1
-                    ret, length = float(episode_returns[i]), int(episode_lengths[i])
-                    all_returns.append(ret)
-                    episode_seconds.append(time.perf_counter() - start_time)
-                    episode_steps.append(global_step)
-                    recent_returns.append(ret)
-                    writer.add_scalar("charts/episodic_return", ret, global_step)
-                    writer.add_scalar("charts/episodic_length", length, global_step)
-                    writer.add_scalar("charts/episodic_return_by_episode", ret, episodes_done)
-                episode_returns[dones] = 0.0
-                episode_lengths[dones] = 0
-                epsilon = epsilon_at(episodes_done, args.start_e, args.end_e, args.epsilon_decay)
+                episodes.end(dones, global_step, limit=args.total_episodes - len(episodes.returns))
+                epsilon = epsilon_at(len(episodes.returns), args.start_e, args.end_e, args.epsilon_decay)
                 writer.add_scalar("charts/epsilon", epsilon, global_step)
                 sps = int(global_step / (time.perf_counter() - start_time))
-                progress.update(episodes_done, global_step, float(np.mean(recent_returns)), sps)
+                progress.update(len(episodes.returns), global_step, episodes.recent_mean(), sps)
             autoreset = dones
             obs = next_obs
 
-            if global_step >= args.learning_starts and rb.size >= args.batch_size:
-                for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
-                    batch = tuple(t.to(device) for t in rb.sample(args.batch_size))
-                    loss, q_taken = gradient_step(q_network, target_network, optimizer, batch, args.gamma,
-                                                  args.double_q)
-                    gradient_steps += 1
-                    if device.type != "cpu":
-                        acting_q_network.sync()
-                    if gradient_steps % 100 == 0:
-                        writer.add_scalar("losses/td_loss", loss.item(), global_step)
-                        writer.add_scalar("losses/q_values", q_taken.item(), global_step)
-            if steps_crossed(step_before, global_step, args.target_network_frequency):
-                target_network.load_state_dict(q_network.state_dict())
+            # --- learn: a gradient step every f env steps, the target synced every C
+            with timer("update"):
+                if global_step >= args.learning_starts and rb.size >= args.batch_size:
+                    for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
+                        batch = tuple(t.to(device) for t in rb.sample(args.batch_size))
+                        loss, q_taken = gradient_step(q_network, target_network, optimizer, batch, args.gamma,
+                                                      args.double_q)
+                        gradient_steps += 1
+                        if device.type != "cpu":
+                            acting_q_network.sync()
+                        if gradient_steps % 100 == 0:
+                            writer.add_scalar("losses/td_loss", loss.item(), global_step)
+                            writer.add_scalar("losses/q_values", q_taken.item(), global_step)
+                if steps_crossed(step_before, global_step, args.target_network_frequency):
+                    target_network.load_state_dict(q_network.state_dict())
             if steps_crossed(step_before, global_step, 1000):
                 writer.add_scalar("charts/SPS", int(global_step / (time.perf_counter() - start_time)), global_step)
+                timer.log(writer, global_step)
     except KeyboardInterrupt:
         interrupted = True
-        print(f"\ninterrupted at step {global_step}, episode {episodes_done}; closing the run", file=sys.stderr)
+        print(f"\ninterrupted at step {global_step}, episode {len(episodes.returns)}; closing the run", file=sys.stderr)
     finally:
+        # --- teardown: whatever stopped the loop, the log and the model are kept
         sps = int(global_step / max(time.perf_counter() - start_time, 1e-9))
         writer.add_scalar("charts/SPS", sps, global_step)
-        progress.update(episodes_done, global_step, float(np.mean(recent_returns)) if recent_returns else 0.0, sps)
+        progress.update(len(episodes.returns), global_step, episodes.recent_mean(empty=0.0), sps)
         progress.close()
-        try:
-            envs.close(terminate=interrupted) if args.vector_mode == "async" else envs.close()
-        except Exception:  # workers that died with the interrupt cannot be closed politely
-            pass
-        model_path = None
-        if args.save_model:
-            model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
+        close_envs(envs, args.vector_mode, interrupted)
+        model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model") if args.save_model else None
+        if model_path:
             torch.save(q_network.state_dict(), model_path)
         writer.flush()
 
-    eval_returns = None
-    if args.eval_episodes and not interrupted:
-        eval_returns = evaluate(q_network, args, device)
-        for i, ret in enumerate(eval_returns):
-            writer.add_scalar("eval/episodic_return", ret, i)
-        print(f"eval: mean return {eval_returns.mean():.1f} +/- {eval_returns.std():.1f} over {len(eval_returns)} greedy episodes")
+    eval_returns = evaluate(q_network, args, device, writer) if args.eval_episodes and not interrupted else None
     writer.close()
-
-    best_return, best_episode = best_recent_mean(all_returns)
-    summary = {
-        "run_dir": run_dir,
-        "global_step": global_step,
-        "gradient_steps": gradient_steps,
-        "episodes": episodes_done,
-        "episode_returns": all_returns,
-        "episode_seconds": episode_seconds,
-        "episode_steps": episode_steps,
-        "mean_recent_return": float(np.mean(recent_returns)) if recent_returns else float("nan"),
-        "best_recent_return": best_return,
-        "best_recent_return_episode": best_episode,
-        "best_recent_return_step": episode_steps[best_episode - 1] if best_episode else 0,
-        "sps": sps,
-        "seconds": time.perf_counter() - start_time,
-        "interrupted": interrupted,
-        "model_path": model_path,
-        "q_network": q_network,
-        "replay_buffer": rb,
-        "eval_returns": eval_returns,
-    }
+    summary = run_summary(run_dir, episodes, global_step, sps, start_time, gradient_steps=gradient_steps,
+                          interrupted=interrupted, model_path=model_path, eval_returns=eval_returns)
     if not interrupted:
         mark_completed(run_dir, summary)
-    return summary
+    return {**summary, "objects": {"q_network": q_network, "replay_buffer": rb}}
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    name = DEFAULT_PRESET
+    if argv and not argv[0].startswith("-"):
+        name = argv.pop(0)
+        if name not in PRESETS:
+            fail(f"unknown preset '{name}'; choose one of: {', '.join(PRESETS)}")
+    listing = "\n".join(f"  {key:<27} {preset.description}" for key, preset in PRESETS.items())
+    description = (
+        f"Double DQN. Usage: ddqn.py [PRESET] [FLAGS]; this is preset '{name}'.\n\n"
+        f"Presets (default '{DEFAULT_PRESET}'):\n{listing}"
+    )
+    args = tyro.cli(Args, default=PRESETS[name].args, args=argv, description=description, prog="ddqn.py")
+    try:
+        check_args(args)
+        check_env(args.env_id)
+        check_vector_mode(args)
+    except ValueError as error:
+        fail(str(error))
+    return args
+
+
+def fail(message: str) -> None:
+    print(f"ddqn.py: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_args(args: Args) -> None:
+    """Raise ValueError, naming the flag, for hyperparameters that cannot train."""
+    positive = ["num_envs", "total_episodes", "total_timesteps", "max_episode_steps", "hidden_size",
+                "buffer_size", "batch_size", "target_network_frequency", "train_frequency", "torch_threads"]
+    for name in positive:
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.batch_size > args.buffer_size:
+        raise ValueError(f"--batch-size ({args.batch_size}) cannot exceed --buffer-size ({args.buffer_size})")
+    if args.num_envs > args.buffer_size:
+        raise ValueError(f"--num-envs ({args.num_envs}) cannot exceed --buffer-size ({args.buffer_size})")
+    if not args.learning_rate > 0:
+        raise ValueError(f"--learning-rate must be positive, got {args.learning_rate}")
+    if not 0 <= args.gamma <= 1:
+        raise ValueError(f"--gamma must lie in [0, 1], got {args.gamma}")
+    for name in ["start_e", "end_e"]:
+        if not 0 <= getattr(args, name) <= 1:
+            raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(args, name)}")
+    if args.end_e > args.start_e:
+        raise ValueError(f"--end-e ({args.end_e}) cannot exceed --start-e ({args.start_e})")
+    if not 0 < args.epsilon_decay <= 1:
+        raise ValueError(f"--epsilon-decay must lie in (0, 1], got {args.epsilon_decay}")
+    if args.learning_starts < 0 or args.eval_episodes < 0:
+        raise ValueError("--learning-starts and --eval-episodes cannot be negative")
+
+
+def check_env(env_id: str) -> None:
+    """Raise ValueError unless env_id names a registered environment with discrete actions."""
+    if env_id not in gym.registry:
+        raise ValueError(f"unknown environment id '{env_id}' (not in gymnasium's registry)")
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as error:  # a registered env whose dependency is missing
+        raise ValueError(f"cannot make '{env_id}': {error}") from None
+    action_space = env.action_space
+    env.close()
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise ValueError(f"DDQN needs a discrete action space; '{env_id}' has {action_space}")
+
+
+def check_vector_mode(args: Args) -> None:
+    """Raise ValueError where the vector mode cannot run this env or these flags."""
+    if args.vector_mode in ("native", "envpool") and args.capture_video:
+        raise ValueError(f"--capture-video needs --vector-mode sync or async, not {args.vector_mode}")
+    if args.vector_mode == "native" and gym.spec(args.env_id).vector_entry_point is None:
+        raise ValueError(f"gymnasium has no native vector env for '{args.env_id}' (CartPole-v1 has one); "
+                         "use --vector-mode sync, async or envpool")
+    if args.vector_mode == "envpool":
+        try:
+            import envpool
+        except ImportError:
+            raise ValueError('--vector-mode envpool needs EnvPool: pip install -e ".[envpool]"') from None
+        if args.env_id not in envpool.list_all_envs():
+            raise ValueError(f"EnvPool has no '{args.env_id}'; use --vector-mode sync or async")
+
 
 
 if __name__ == "__main__":

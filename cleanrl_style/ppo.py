@@ -1,18 +1,15 @@
 """PPO with a categorical policy on Gymnasium vector environments, as in the report's PPO sections.
 
-The report's update, which is that of a well-known minimal PyTorch PPO: separate actor and
-critic MLPs (two hidden layers of 64, tanh); after every `update_timesteps` steps, Monte-Carlo
-rewards-to-go reset at every episode end and normalised to zero mean and unit std;
-advantages = returns - V(s) with V as it was when acting; then K epochs of one gradient step
-each on the whole batch, loss = -min(r A, clip(r) A) + 0.5 MSE(V, R) - 0.01 entropy, one Adam
-with an actor and a critic learning rate. GAE, advantage normalisation, bootstrapping at cuts,
-gradient clipping, learning-rate annealing, a KL stop and observation normalisation are flags
-beyond the report; the report presets leave them off. Acting runs the networks' forward
-pass in numpy on views of the torch weights; the update runs in torch.
+The report's update (that of a well-known minimal PyTorch PPO): separate actor and critic MLPs;
+every `update_timesteps` steps, Monte-Carlo rewards-to-go normalised to zero mean and unit std,
+A = R - V(s), then K epochs of one full-batch step on -min(r A, clip(r) A) + 0.5 MSE(V, R) -
+0.01 entropy. GAE, advantage normalisation, bootstrapping at cuts, gradient clipping,
+learning-rate annealing, a KL stop, and observation and reward normalisation are flags beyond
+the report. Acting runs the networks in numpy on views of the torch weights.
 
-    python cleanrl_style/ppo.py lunarlander
+    python cleanrl_style/ppo.py lunarlander                   # a preset of the report (the default)
     python cleanrl_style/ppo.py lunarlander-fast --seed 2
-    python cleanrl_style/ppo.py --help
+    python cleanrl_style/ppo.py --help                        # every preset and flag
 
 Logs go to runs/{env_id}__{exp_name}__{seed}__{unix_time}/ for TensorBoard.
 """
@@ -109,150 +106,51 @@ class Args:
     """divide rewards by the running std of the discounted return, clipped to +/-10 (beyond the report)"""
 
 
-def _preset(description: str, **fields) -> tuple[str, Args]:
-    return description, Args(**fields)
+@dataclass(frozen=True)
+class Preset:
+    """A setting: one line on what the report found with it (or what it adds beyond the report),
+    its Args, and whether it is one of the report's own settings."""
+
+    description: str
+    args: Args
+    from_report: bool = True
 
 
-PRESETS: dict[str, tuple[str, Args]] = {
-    "lunarlander": _preset(
+def named(presets: dict[str, Preset]) -> dict[str, Preset]:
+    """Each preset's runs are named after it: exp_name 'ppo-<key>'."""
+    return {key: dataclasses.replace(preset, args=dataclasses.replace(preset.args, exp_name=f"ppo-{key}"))
+            for key, preset in presets.items()}
+
+
+BEYOND = dict(from_report=False)
+
+PRESETS: dict[str, Preset] = named({
+    "lunarlander": Preset(
         "report's best LunarLander setting, K=30, update every 900 steps (the report also says 300 once), "
         "episodes of at most 300 steps: converges close to 200",
-        exp_name="ppo-lunarlander",
-    ),
-    "lunarlander-epochs-5": _preset(
+        Args()),  # the defaults are this setting
+    "lunarlander-epochs-5": Preset(
         "K=5: converges close to 100 instead of 200 (higher K learns better and faster)",
-        exp_name="ppo-lunarlander-epochs-5",
-        update_epochs=5,
-    ),
-    "lunarlander-update-150": _preset(
+        Args(update_epochs=5)),
+    "lunarlander-update-150": Preset(
         "update every 150 steps: too frequent, jeopardises the final performance",
-        exp_name="ppo-lunarlander-update-150",
-        update_timesteps=150,
-    ),
-    "lunarlander-update-6000": _preset(
+        Args(update_timesteps=150)),
+    "lunarlander-update-6000": Preset(
         "update every 6000 steps: learns, with a higher variance and a lower final mean",
-        exp_name="ppo-lunarlander-update-6000",
-        update_timesteps=6000,
-    ),
-    "lunarlander-actor-lr-3e-3": _preset(
+        Args(update_timesteps=6000)),
+    "lunarlander-actor-lr-3e-3": Preset(
         "actor lr 3e-3, above the critic's 1e-3: not beneficial (the critic should learn faster)",
-        exp_name="ppo-lunarlander-actor-lr-3e-3",
-        actor_learning_rate=3e-3,
-    ),
-    "cartpole": _preset(
+        Args(actor_learning_rate=3e-3)),
+    "cartpole": Preset(
         "beyond the report: the LunarLander setting on CartPole-v1 with its 500-step episodes",
-        exp_name="ppo-cartpole",
-        env_id="CartPole-v1",
-        max_episode_steps=500,
-        total_timesteps=200_000,
-    ),
-    "lunarlander-fast": _preset(
+        Args(env_id="CartPole-v1", max_episode_steps=500, total_timesteps=200_000), **BEYOND),
+    "lunarlander-fast": Preset(
         "beyond the report: 8 envs, GAE, 8 minibatches x 10 epochs, bootstrapped cuts, normalised rewards",
-        exp_name="ppo-lunarlander-fast",
-        num_envs=8,
-        max_episode_steps=1000,
-        update_timesteps=2048,
-        update_epochs=10,
-        num_minibatches=8,
-        gae_lambda=0.95,
-        norm_adv=True,
-        bootstrap_truncated=True,
-        max_grad_norm=0.5,
-        norm_reward=True,
-    ),
-}
+        Args(num_envs=8, max_episode_steps=1000, update_timesteps=2048, update_epochs=10, num_minibatches=8,
+             gae_lambda=0.95, norm_adv=True, bootstrap_truncated=True, max_grad_norm=0.5, norm_reward=True),
+        **BEYOND),
+})
 DEFAULT_PRESET = "lunarlander"
-
-
-def cli(argv: list[str] | None = None) -> Args:
-    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    name = DEFAULT_PRESET
-    if argv and not argv[0].startswith("-"):
-        name = argv.pop(0)
-        if name not in PRESETS:
-            fail(f"unknown preset '{name}'; choose one of: {', '.join(PRESETS)}")
-    listing = "\n".join(f"  {key:<27} {description}" for key, (description, _) in PRESETS.items())
-    description = (
-        f"PPO, discrete actions. Usage: ppo.py [PRESET] [FLAGS]; this is preset '{name}'.\n\n"
-        f"Presets (default '{DEFAULT_PRESET}'):\n{listing}"
-    )
-    args = tyro.cli(Args, default=PRESETS[name][1], args=argv, description=description, prog="ppo.py")
-    try:
-        check_args(args)
-        check_env(args.env_id)
-        check_vector_mode(args)
-    except ValueError as error:
-        fail(str(error))
-    return args
-
-
-def fail(message: str) -> None:
-    print(f"ppo.py: error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
-def check_args(args: Args) -> None:
-    """Raise ValueError, naming the flag, for hyperparameters that cannot train."""
-    positive = ["num_envs", "total_timesteps", "max_episode_steps", "update_timesteps", "update_epochs",
-                "num_minibatches", "hidden_size", "torch_threads"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.update_timesteps % args.num_envs:
-        raise ValueError(f"--num-envs ({args.num_envs}) must divide --update-timesteps ({args.update_timesteps})")
-    if args.update_timesteps % args.num_minibatches:
-        raise ValueError(
-            f"--num-minibatches ({args.num_minibatches}) must divide --update-timesteps ({args.update_timesteps})")
-    for name in ["actor_learning_rate", "critic_learning_rate"]:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if not 0 <= args.gamma <= 1:
-        raise ValueError(f"--gamma must lie in [0, 1], got {args.gamma}")
-    if args.gae_lambda is not None and not 0 <= args.gae_lambda <= 1:
-        raise ValueError(f"--gae-lambda must lie in [0, 1], got {args.gae_lambda}")
-    if not args.clip_coef > 0:
-        raise ValueError(f"--clip-coef must be positive, got {args.clip_coef}")
-    if args.ent_coef < 0 or args.vf_coef < 0:
-        raise ValueError("--ent-coef and --vf-coef cannot be negative")
-    for name in ["max_grad_norm", "target_kl"]:
-        if getattr(args, name) is not None and not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.bootstrap_truncated and args.gae_lambda is None:
-        # the report's critic learns normalised returns, which are not on the rewards' scale
-        raise ValueError("--bootstrap-truncated needs --gae-lambda (the report's returns are normalised)")
-    if args.eval_episodes < 0:
-        raise ValueError("--eval-episodes cannot be negative")
-
-
-def check_env(env_id: str) -> None:
-    """Raise ValueError unless env_id names a registered environment with discrete actions."""
-    if env_id not in gym.registry:
-        raise ValueError(f"unknown environment id '{env_id}' (not in gymnasium's registry)")
-    try:
-        env = gym.make(env_id)
-    except gym.error.Error as error:  # a registered env whose dependency is missing
-        raise ValueError(f"cannot make '{env_id}': {error}") from None
-    action_space = env.action_space
-    env.close()
-    if not isinstance(action_space, gym.spaces.Discrete):
-        raise ValueError(f"ppo.py needs a discrete action space; '{env_id}' has {action_space} (see ppo_continuous.py)")
-
-
-def check_vector_mode(args: Args) -> None:
-    """Raise ValueError where the vector mode cannot run this env or these flags."""
-    if args.vector_mode in ("native", "envpool") and args.capture_video:
-        raise ValueError(f"--capture-video needs --vector-mode sync or async, not {args.vector_mode}")
-    if args.vector_mode == "native" and gym.spec(args.env_id).vector_entry_point is None:
-        raise ValueError(f"gymnasium has no native vector env for '{args.env_id}' (CartPole-v1 has one); "
-                         "use --vector-mode sync, async or envpool")
-    if args.vector_mode == "envpool":
-        try:
-            import envpool
-        except ImportError:
-            raise ValueError('--vector-mode envpool needs EnvPool: pip install -e ".[envpool]"') from None
-        if args.env_id not in envpool.list_all_envs():
-            raise ValueError(f"EnvPool has no '{args.env_id}'; use --vector-mode sync or async")
 
 
 def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool, run_dir: str):
@@ -331,7 +229,7 @@ class Agent(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
-    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def policy_and_value(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Log-probabilities of `actions`, the policy's entropy, and the values, with gradients."""
         log_probs = torch.log_softmax(self.actor(obs), dim=-1)
         entropy = -(log_probs.exp() * log_probs).sum(-1)
@@ -354,10 +252,10 @@ def numpy_mlp(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.
 
 
 class NumpyPolicy:
-    """The agent's acting in numpy. Acting runs once per vector step on a few observations,
-    where torch's per-op dispatch costs more than the maths (on a 2-core CPU, a step for 8
-    LunarLander observations took 55 us here, 150 us in torch, 300 us with torch.distributions).
-    Call `sync` after each update (free on the CPU, where the arrays are views; a copy on CUDA)."""
+    """The agent's acting in numpy, beside `Agent.policy_and_value` (a test keeps the two equal).
+    Acting runs once per vector step on a few observations, where torch's per-op dispatch costs
+    more than the maths. Call `sync` after each update (free on the CPU, where the arrays are
+    views; a copy on CUDA)."""
 
     def __init__(self, agent: Agent, seed: int | np.random.SeedSequence):
         self.agent = agent
@@ -379,6 +277,30 @@ class NumpyPolicy:
 
     def value(self, obs: np.ndarray) -> np.ndarray:
         return numpy_mlp(self.critic, obs)[:, 0]
+
+
+@dataclass
+class Rollout:
+    """One rollout's storage, preallocated as [steps, envs, ...]. `real` is False on autoreset
+    steps, which gymnasium spends resetting an env whose episode ended: no transition, left out
+    of the loss."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    logprobs: np.ndarray
+    values: np.ndarray
+    rewards: np.ndarray
+    terminations: np.ndarray
+    truncations: np.ndarray
+    real: np.ndarray
+
+    @classmethod
+    def zeros(cls, num_steps: int, num_envs: int, obs_dim: int) -> Rollout:
+        shape = (num_steps, num_envs)
+        return cls(obs=np.zeros((*shape, obs_dim), dtype=np.float32), actions=np.zeros(shape, dtype=np.int64),
+                   logprobs=np.zeros(shape, dtype=np.float32), values=np.zeros(shape, dtype=np.float32),
+                   rewards=np.zeros(shape, dtype=np.float64), terminations=np.zeros(shape, dtype=bool),
+                   truncations=np.zeros(shape, dtype=bool), real=np.zeros(shape, dtype=bool))
 
 
 class RunningMeanStd:
@@ -403,7 +325,7 @@ class RunningMeanStd:
 class RewardScaler:
     """Divides each reward by the running std of the envs' discounted returns, as gymnasium's
     NormalizeReward does, so that the critic's targets stay near unit scale whatever the env
-    pays (BipedalWalker's -100 at a fall would otherwise dominate every value loss)."""
+    pays (LunarLander's -100 at a crash would otherwise dominate every value loss)."""
 
     def __init__(self, num_envs: int, gamma: float):
         self.return_rms = RunningMeanStd(())
@@ -477,6 +399,25 @@ def normalize(x: np.ndarray) -> np.ndarray:
     return (x - x.mean()) / (x.std() + 1e-7)
 
 
+def returns_and_advantages(rollout: Rollout, last_values: np.ndarray, args: Args) -> tuple[np.ndarray, np.ndarray]:
+    """The critic's targets and the advantages of a rollout: the report's normalised Monte-Carlo
+    returns with A = R - V, or GAE with R = A + V. V(s_{t+1}) of a stored step is the next row's
+    value, and after the last row `last_values`, those of the observations the rollout stops at.
+    On a step that ended an episode the next row is the autoreset step, whose observation is the
+    episode's final one."""
+    next_values = np.concatenate([rollout.values[1:], last_values[None]], axis=0)
+    truncations = rollout.truncations.copy()
+    truncations[-1] |= ~rollout.terminations[-1]  # the rollout's end cuts every episode still running
+    if args.gae_lambda is None:
+        returns = discounted_returns(rollout.rewards, rollout.terminations, truncations, next_values, args.gamma,
+                                     args.bootstrap_truncated)
+        returns[rollout.real] = normalize(returns[rollout.real])
+        return returns, returns - rollout.values
+    advantages = gae_advantages(rollout.rewards, rollout.values, rollout.terminations, truncations, next_values,
+                                args.gamma, args.gae_lambda, args.bootstrap_truncated)
+    return advantages + rollout.values, advantages
+
+
 def clipped_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
     """PPO's clipped surrogate, negated for gradient descent: -E[min(r A, clip(r, 1-eps, 1+eps) A)]."""
     unclipped = ratio * advantages
@@ -494,7 +435,7 @@ def update_agent(agent: Agent, optimizer: torch.optim.Optimizer, batch: tuple[to
     for epoch in range(args.update_epochs):
         order = minibatch_rng.permutation(batch_size) if args.num_minibatches > 1 else np.arange(batch_size)
         for mb in np.array_split(order, args.num_minibatches):
-            new_logprobs, entropy, new_values = agent.evaluate(b_obs[mb], b_actions[mb])
+            new_logprobs, entropy, new_values = agent.policy_and_value(b_obs[mb], b_actions[mb])
             log_ratio = new_logprobs - b_logprobs[mb]
             ratio = log_ratio.exp()
             with torch.no_grad():
@@ -525,6 +466,81 @@ def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:
     return float("nan") if target_var == 0 else float(1 - np.var(target - predicted) / target_var)
 
 
+def best_recent_mean(returns: list[float], window: int = 100) -> tuple[float, int]:
+    """The best mean return over `window` consecutive episodes (over all of them while there are
+    fewer) and the 1-based number of the episode that closes the first such window; (nan, 0)
+    without episodes. A run can hold its best and then forget, so the last window alone hides it."""
+    if not returns:
+        return float("nan"), 0
+    window = min(window, len(returns))
+    sums = np.cumsum(np.insert(np.asarray(returns, dtype=np.float64), 0, 0.0))
+    means = (sums[window:] - sums[:-window]) / window
+    best = int(np.argmax(means))
+    return float(means[best]), best + window
+
+
+class Episodes:
+    """Each env's running return and length, and every finished episode's return, global step and
+    wall second, written to TensorBoard as it ends."""
+
+    def __init__(self, num_envs: int, writer: SummaryWriter, start_time: float):
+        self.writer, self.start_time = writer, start_time
+        self.running_returns = np.zeros(num_envs)
+        self.running_lengths = np.zeros(num_envs, dtype=np.int64)
+        self.returns: list[float] = []
+        self.steps: list[int] = []  # the global step at each episode's end
+        self.seconds: list[float] = []  # wall seconds at each episode's end, for time-to-solve figures
+        self.recent: deque[float] = deque(maxlen=100)
+
+    def add(self, rewards: np.ndarray, real: np.ndarray) -> None:
+        self.running_returns += np.where(real, rewards, 0.0)
+        self.running_lengths += real
+
+    def end(self, dones: np.ndarray, global_step: int) -> None:
+        """Count and log the episodes that `dones` ends."""
+        for i in np.flatnonzero(dones):
+            ret = float(self.running_returns[i])
+            self.returns.append(ret)
+            self.steps.append(global_step)
+            self.seconds.append(time.perf_counter() - self.start_time)
+            self.recent.append(ret)
+            self.writer.add_scalar("charts/episodic_return", ret, global_step)
+            self.writer.add_scalar("charts/episodic_length", int(self.running_lengths[i]), global_step)
+        self.running_returns[dones] = 0.0
+        self.running_lengths[dones] = 0
+
+    def recent_mean(self, empty: float = float("nan")) -> float:
+        return float(np.mean(self.recent)) if self.recent else empty
+
+
+class PhaseTimer:
+    """Wall seconds spent in the loop's phases, logged as shares of the time between two logs
+    (charts/time_env, charts/time_act, charts/time_update; the rest is storage, bookkeeping and
+    logging), so that a run says where its time goes. `with timer("env"): ...` times a phase."""
+
+    def __init__(self, *phases: str):
+        self.seconds = dict.fromkeys(phases, 0.0)
+        self.since = time.perf_counter()
+        self.phase = ""
+
+    def __call__(self, phase: str) -> PhaseTimer:
+        self.phase = phase
+        return self
+
+    def __enter__(self) -> None:
+        self.started = time.perf_counter()
+
+    def __exit__(self, *exc) -> None:
+        self.seconds[self.phase] += time.perf_counter() - self.started
+
+    def log(self, writer: SummaryWriter, global_step: int) -> None:
+        now = time.perf_counter()
+        for phase, seconds in self.seconds.items():
+            writer.add_scalar(f"charts/time_{phase}", seconds / max(now - self.since, 1e-9), global_step)
+            self.seconds[phase] = 0.0
+        self.since = now
+
+
 class Progress:
     """A tqdm bar on a terminal; elsewhere (logs, CI) a plain line every few seconds."""
 
@@ -550,8 +566,10 @@ class Progress:
             self.bar.close()
 
 
-def evaluate_policy(agent: Agent, obs_rms: RunningMeanStd | None, args: Args, device: torch.device) -> np.ndarray:
-    """Returns of `args.eval_episodes` greedy (argmax) episodes on a fresh env seeded apart from training."""
+def evaluate(agent: Agent, obs_rms: RunningMeanStd | None, args: Args, device: torch.device,
+             writer: SummaryWriter) -> list[float]:
+    """Returns of `args.eval_episodes` greedy (argmax) episodes on a fresh env seeded apart from
+    training, logged as eval/episodic_return and printed."""
     env = gym.make(args.env_id, max_episode_steps=args.max_episode_steps)
     returns = []
     obs, _ = env.reset(seed=args.seed + 100_000)
@@ -564,50 +582,72 @@ def evaluate_policy(agent: Agent, obs_rms: RunningMeanStd | None, args: Args, de
             obs, reward, terminated, truncated, _ = env.step(action)
             episode_return += float(reward)
             done = terminated or truncated
+        writer.add_scalar("eval/episodic_return", episode_return, len(returns))
         returns.append(episode_return)
         obs, _ = env.reset()
     env.close()
-    return np.array(returns)
+    print(f"eval: mean return {np.mean(returns):.1f} +/- {np.std(returns):.1f} over {len(returns)} greedy episodes")
+    return returns
 
 
-def best_recent_mean(returns: list[float], window: int = 100) -> tuple[float, int]:
-    """The best mean return over `window` consecutive episodes (over all of them while there are
-    fewer) and the 1-based number of the episode that closes the first such window; (nan, 0)
-    without episodes. A run can hold its best and then forget, so the last window alone hides it."""
-    if not returns:
-        return float("nan"), 0
-    window = min(window, len(returns))
-    sums = np.cumsum(np.insert(np.asarray(returns, dtype=np.float64), 0, 0.0))
-    means = (sums[window:] - sums[:-window]) / window
-    best = int(np.argmax(means))
-    return float(means[best]), best + window
+def save_model(path: str, agent: Agent, obs_rms: RunningMeanStd | None) -> None:
+    """The agent's weights and the observation statistics, all tensors and numbers, so that
+    `torch.load(path, weights_only=True)` reads it back without running code from the file."""
+    obs_stats = None if obs_rms is None else {
+        "mean": torch.from_numpy(obs_rms.mean), "var": torch.from_numpy(obs_rms.var), "count": float(obs_rms.count)}
+    torch.save({"agent": agent.state_dict(), "obs_rms": obs_stats}, path)
+
+
+def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
+    try:
+        envs.close(terminate=interrupted) if vector_mode == "async" else envs.close()
+    except Exception:  # workers that died with the interrupt cannot be closed politely
+        pass
+
+
+def run_summary(run_dir: str, episodes: Episodes, global_step: int, sps: int, start_time: float, **fields) -> dict:
+    """The run's plain values, which `main` returns and completed.json holds: steps, episodes and
+    their returns, the last and the best 100-episode means, SPS, seconds, and `fields`."""
+    best_return, best_episode = best_recent_mean(episodes.returns)
+    return {
+        "run_dir": run_dir,
+        "global_step": global_step,
+        "episodes": len(episodes.returns),
+        "episode_returns": episodes.returns,
+        "episode_seconds": episodes.seconds,
+        "episode_steps": episodes.steps,
+        "mean_recent_return": episodes.recent_mean(),
+        "best_recent_return": best_return,
+        "best_recent_return_episode": best_episode,
+        "best_recent_return_step": episodes.steps[best_episode - 1] if best_episode else 0,
+        "sps": sps,
+        "seconds": time.perf_counter() - start_time,
+        **fields,
+    }
 
 
 def mark_completed(run_dir: str, summary: dict) -> None:
-    """Write the summary's plain values to `completed.json`, atomically and last: a sweep
-    (benchmarks/reproduce.py) skips a run folder that has it and re-runs one that does not."""
-    fields = {key: value for key, value in summary.items() if isinstance(value, (bool, int, float, str))}
-    if summary.get("eval_returns") is not None:
-        fields["eval_returns"] = [float(x) for x in summary["eval_returns"]]
+    """Write the summary to `completed.json`, atomically and last: a sweep (benchmarks/reproduce.py)
+    skips a run folder that has it and re-runs one that does not."""
     partial = os.path.join(run_dir, "completed.json.partial")
     with open(partial, "w") as f:
-        json.dump(fields, f, indent=1)
+        json.dump(summary, f, indent=1)
     os.replace(partial, os.path.join(run_dir, "completed.json"))
 
 
 def main(args: Args) -> dict:
-    """Train; return a summary (run folder, steps, episodes, returns, SPS, interrupted)."""
+    """Train; return the run's summary (see `run_summary`), with the trained agent under "objects"."""
     check_args(args)
     check_env(args.env_id)
     check_vector_mode(args)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
+    run_dir = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
     writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
     )
 
+    # --- set-up: seeding, the envs, the agent, the rollout storage
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -632,31 +672,17 @@ def main(args: Args) -> dict:
     acting_seed, minibatch_seed = np.random.SeedSequence(args.seed).spawn(2)
     policy = NumpyPolicy(agent, acting_seed)
     minibatch_rng = np.random.default_rng(minibatch_seed)
-
-    # Rollout storage, preallocated: [steps, envs]. `real` is False on autoreset steps, which
-    # gymnasium spends resetting an env whose episode ended: no transition, left out of the loss.
     num_steps = args.update_timesteps // args.num_envs
-    obs_buf = np.zeros((num_steps, args.num_envs, obs_dim), dtype=np.float32)
-    actions_buf = np.zeros((num_steps, args.num_envs), dtype=np.int64)
-    logprobs_buf = np.zeros((num_steps, args.num_envs), dtype=np.float32)
-    values_buf = np.zeros((num_steps, args.num_envs), dtype=np.float32)
-    rewards_buf = np.zeros((num_steps, args.num_envs), dtype=np.float64)
-    terminations_buf = np.zeros((num_steps, args.num_envs), dtype=bool)
-    truncations_buf = np.zeros((num_steps, args.num_envs), dtype=bool)
-    real_buf = np.zeros((num_steps, args.num_envs), dtype=bool)
+    rollout = Rollout.zeros(num_steps, args.num_envs, obs_dim)
 
     global_step = updates = 0
-    episode_returns = np.zeros(args.num_envs)
-    episode_lengths = np.zeros(args.num_envs, dtype=np.int64)
-    autoreset = np.zeros(args.num_envs, dtype=bool)
-    all_returns: list[float] = []
-    episode_seconds: list[float] = []
-    episode_steps: list[int] = []  # the global step at each episode's end
-    recent_returns: deque[float] = deque(maxlen=100)
+    autoreset = np.zeros(args.num_envs, dtype=bool)  # envs whose next step is gymnasium's autoreset
     progress = Progress(args.total_timesteps)
+    timer = PhaseTimer("env", "act", "update")
     interrupted = False
     num_updates = -(-args.total_timesteps // args.update_timesteps)
     start_time = time.perf_counter()
+    episodes = Episodes(args.num_envs, writer, start_time)
 
     raw_obs, _ = envs.reset(seed=args.seed)
     if obs_rms is not None:
@@ -668,119 +694,162 @@ def main(args: Args) -> dict:
                 for group, lr in zip(optimizer.param_groups, initial_lrs):
                     group["lr"] = lr * max(1.0 - updates / num_updates, 0.0)
 
+            # --- rollout: num_steps vector steps with the numpy policy
             for step in range(num_steps):
-                obs_buf[step] = obs
-                real_buf[step] = ~autoreset
-                actions, logprobs_buf[step], values_buf[step] = policy.act(obs)
-                actions_buf[step] = actions
-
-                raw_obs, rewards, terminations, truncations, _ = envs.step(actions)
+                rollout.obs[step] = obs
+                rollout.real[step] = ~autoreset
+                with timer("act"):
+                    actions, rollout.logprobs[step], rollout.values[step] = policy.act(obs)
+                rollout.actions[step] = actions
+                with timer("env"):
+                    raw_obs, rewards, terminations, truncations, _ = envs.step(actions)
                 real = ~autoreset
                 dones = terminations | truncations
-                rewards_buf[step] = rewards if reward_scaler is None else reward_scaler.scale(rewards, real, dones)
-                terminations_buf[step] = terminations
-                truncations_buf[step] = truncations
+                rollout.rewards[step] = rewards if reward_scaler is None else reward_scaler.scale(rewards, real, dones)
+                rollout.terminations[step] = terminations
+                rollout.truncations[step] = truncations
                 global_step += int(real.sum())
-                episode_returns += np.where(real, rewards, 0.0)
-                episode_lengths += real
-
+                episodes.add(rewards, real)
                 if dones.any():
-                    for i in np.flatnonzero(dones):
-                        ret, length = float(episode_returns[i]), int(episode_lengths[i])
-                        all_returns.append(ret)
-                        episode_seconds.append(time.perf_counter() - start_time)
-                        episode_steps.append(global_step)
-                        recent_returns.append(ret)
-                        writer.add_scalar("charts/episodic_return", ret, global_step)
-                        writer.add_scalar("charts/episodic_length", length, global_step)
-                    episode_returns[dones] = 0.0
-                    episode_lengths[dones] = 0
+                    episodes.end(dones, global_step)
                 autoreset = dones
                 if obs_rms is not None:
                     obs_rms.update(raw_obs)
                 obs = obs_rms.normalize(raw_obs) if obs_rms is not None else raw_obs
 
-            # V(s_{t+1}) for every stored step: the next row's value, and after the last row the
-            # value of the observation the rollout stops at. On a step that ended an episode the
-            # next row is the autoreset step, whose observation is the episode's final one.
-            last_values = policy.value(obs)
-            next_values = np.concatenate([values_buf[1:], last_values[None]], axis=0)
-            truncations_cut = truncations_buf.copy()
-            truncations_cut[-1] |= ~terminations_buf[-1]  # the rollout's end cuts every episode still running
+            # --- returns, advantages and the update: K epochs of the clipped loss
+            with timer("update"):
+                returns, advantages = returns_and_advantages(rollout, policy.value(obs), args)
+                batch = tuple(torch.from_numpy(x[rollout.real]).to(device) for x in (
+                    rollout.obs, rollout.actions, rollout.logprobs, advantages.astype(np.float32),
+                    returns.astype(np.float32)))
+                stats = update_agent(agent, optimizer, batch, args, minibatch_rng)
+                updates += 1
+                policy.sync()
 
-            if args.gae_lambda is None:
-                returns = discounted_returns(rewards_buf, terminations_buf, truncations_cut, next_values, args.gamma,
-                                             args.bootstrap_truncated)
-                returns[real_buf] = normalize(returns[real_buf])
-                advantages = returns - values_buf
-            else:
-                advantages = gae_advantages(rewards_buf, values_buf, terminations_buf, truncations_cut, next_values,
-                                            args.gamma, args.gae_lambda, args.bootstrap_truncated)
-                returns = advantages + values_buf
-
-            batch = tuple(torch.from_numpy(x[real_buf]).to(device) for x in
-                          (obs_buf, actions_buf, logprobs_buf, advantages.astype(np.float32), returns.astype(np.float32)))
-            stats = update_agent(agent, optimizer, batch, args, minibatch_rng)
-            updates += 1
-            policy.sync()
-
+            # --- logging, once per update
             sps = int(global_step / (time.perf_counter() - start_time))
             writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             for name, value in stats.items():
                 writer.add_scalar(f"losses/{name}", value, global_step)
             writer.add_scalar("losses/explained_variance",
-                              explained_variance(values_buf[real_buf], returns[real_buf]), global_step)
-            progress.update(global_step, float(np.mean(recent_returns)) if recent_returns else 0.0, sps)
+                              explained_variance(rollout.values[rollout.real], returns[rollout.real]), global_step)
+            timer.log(writer, global_step)
+            progress.update(global_step, episodes.recent_mean(empty=0.0), sps)
     except KeyboardInterrupt:
         interrupted = True
         print(f"\ninterrupted at step {global_step}; closing the run", file=sys.stderr)
     finally:
+        # --- teardown: whatever stopped the loop, the log and the model are kept
         sps = int(global_step / max(time.perf_counter() - start_time, 1e-9))
         writer.add_scalar("charts/SPS", sps, global_step)
         progress.close()
-        try:
-            envs.close(terminate=interrupted) if args.vector_mode == "async" else envs.close()
-        except Exception:  # workers that died with the interrupt cannot be closed politely
-            pass
-        model_path = None
-        if args.save_model:
-            model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
-            obs_stats = None if obs_rms is None else {"mean": obs_rms.mean, "var": obs_rms.var, "count": obs_rms.count}
-            torch.save({"agent": agent.state_dict(), "obs_rms": obs_stats}, model_path)
+        close_envs(envs, args.vector_mode, interrupted)
+        model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model") if args.save_model else None
+        if model_path:
+            save_model(model_path, agent, obs_rms)
         writer.flush()
 
-    eval_returns = None
-    if args.eval_episodes and not interrupted:
-        eval_returns = evaluate_policy(agent, obs_rms, args, device)
-        for i, ret in enumerate(eval_returns):
-            writer.add_scalar("eval/episodic_return", ret, i)
-        print(f"eval: mean return {eval_returns.mean():.1f} +/- {eval_returns.std():.1f} over {len(eval_returns)} greedy episodes")
+    eval_returns = evaluate(agent, obs_rms, args, device, writer) if args.eval_episodes and not interrupted else None
     writer.close()
-
-    best_return, best_episode = best_recent_mean(all_returns)
-    summary = {
-        "run_dir": run_dir,
-        "global_step": global_step,
-        "updates": updates,
-        "episodes": len(all_returns),
-        "episode_returns": all_returns,
-        "episode_seconds": episode_seconds,
-        "episode_steps": episode_steps,
-        "mean_recent_return": float(np.mean(recent_returns)) if recent_returns else float("nan"),
-        "best_recent_return": best_return,
-        "best_recent_return_episode": best_episode,
-        "best_recent_return_step": episode_steps[best_episode - 1] if best_episode else 0,
-        "sps": sps,
-        "seconds": time.perf_counter() - start_time,
-        "interrupted": interrupted,
-        "model_path": model_path,
-        "agent": agent,
-        "eval_returns": eval_returns,
-    }
+    summary = run_summary(run_dir, episodes, global_step, sps, start_time, updates=updates, interrupted=interrupted,
+                          model_path=model_path, eval_returns=eval_returns)
     if not interrupted:
         mark_completed(run_dir, summary)
-    return summary
+    return {**summary, "objects": {"agent": agent}}
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    name = DEFAULT_PRESET
+    if argv and not argv[0].startswith("-"):
+        name = argv.pop(0)
+        if name not in PRESETS:
+            fail(f"unknown preset '{name}'; choose one of: {', '.join(PRESETS)}")
+    listing = "\n".join(f"  {key:<27} {preset.description}" for key, preset in PRESETS.items())
+    description = (
+        f"PPO, discrete actions. Usage: ppo.py [PRESET] [FLAGS]; this is preset '{name}'.\n\n"
+        f"Presets (default '{DEFAULT_PRESET}'):\n{listing}"
+    )
+    args = tyro.cli(Args, default=PRESETS[name].args, args=argv, description=description, prog="ppo.py")
+    try:
+        check_args(args)
+        check_env(args.env_id)
+        check_vector_mode(args)
+    except ValueError as error:
+        fail(str(error))
+    return args
+
+
+def fail(message: str) -> None:
+    print(f"ppo.py: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_args(args: Args) -> None:
+    """Raise ValueError, naming the flag, for hyperparameters that cannot train."""
+    positive = ["num_envs", "total_timesteps", "max_episode_steps", "update_timesteps", "update_epochs",
+                "num_minibatches", "hidden_size", "torch_threads"]
+    for name in positive:
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.update_timesteps % args.num_envs:
+        raise ValueError(f"--num-envs ({args.num_envs}) must divide --update-timesteps ({args.update_timesteps})")
+    if args.update_timesteps % args.num_minibatches:
+        raise ValueError(
+            f"--num-minibatches ({args.num_minibatches}) must divide --update-timesteps ({args.update_timesteps})")
+    for name in ["actor_learning_rate", "critic_learning_rate"]:
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not 0 <= args.gamma <= 1:
+        raise ValueError(f"--gamma must lie in [0, 1], got {args.gamma}")
+    if args.gae_lambda is not None and not 0 <= args.gae_lambda <= 1:
+        raise ValueError(f"--gae-lambda must lie in [0, 1], got {args.gae_lambda}")
+    if not args.clip_coef > 0:
+        raise ValueError(f"--clip-coef must be positive, got {args.clip_coef}")
+    if args.ent_coef < 0 or args.vf_coef < 0:
+        raise ValueError("--ent-coef and --vf-coef cannot be negative")
+    for name in ["max_grad_norm", "target_kl"]:
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.bootstrap_truncated and args.gae_lambda is None:
+        # the report's critic learns normalised returns, which are not on the rewards' scale
+        raise ValueError("--bootstrap-truncated needs --gae-lambda (the report's returns are normalised)")
+    if args.eval_episodes < 0:
+        raise ValueError("--eval-episodes cannot be negative")
+
+
+def check_env(env_id: str) -> None:
+    """Raise ValueError unless env_id names a registered environment with discrete actions."""
+    if env_id not in gym.registry:
+        raise ValueError(f"unknown environment id '{env_id}' (not in gymnasium's registry)")
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as error:  # a registered env whose dependency is missing
+        raise ValueError(f"cannot make '{env_id}': {error}") from None
+    action_space = env.action_space
+    env.close()
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise ValueError(f"ppo.py needs a discrete action space; '{env_id}' has {action_space} (see ppo_continuous.py)")
+
+
+def check_vector_mode(args: Args) -> None:
+    """Raise ValueError where the vector mode cannot run this env or these flags."""
+    if args.vector_mode in ("native", "envpool") and args.capture_video:
+        raise ValueError(f"--capture-video needs --vector-mode sync or async, not {args.vector_mode}")
+    if args.vector_mode == "native" and gym.spec(args.env_id).vector_entry_point is None:
+        raise ValueError(f"gymnasium has no native vector env for '{args.env_id}' (CartPole-v1 has one); "
+                         "use --vector-mode sync, async or envpool")
+    if args.vector_mode == "envpool":
+        try:
+            import envpool
+        except ImportError:
+            raise ValueError('--vector-mode envpool needs EnvPool: pip install -e ".[envpool]"') from None
+        if args.env_id not in envpool.list_all_envs():
+            raise ValueError(f"EnvPool has no '{args.env_id}'; use --vector-mode sync or async")
+
 
 
 if __name__ == "__main__":

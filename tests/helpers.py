@@ -45,6 +45,17 @@ class CountingEnv(gym.Env):
         return obs, float(self.t), self.t >= self.length, False, {}
 
 
+def hand_built_rollout(script, *action_dims):
+    """A PPO script's Rollout of 3 steps of one env: rewards 1, 2, 3, an episode that terminates
+    at the second, V = 0.5 throughout (`action_dims`: ppo_continuous's action size)."""
+    rollout = script.Rollout.zeros(3, 1, 1, *action_dims)
+    rollout.rewards[:, 0] = [1.0, 2.0, 3.0]
+    rollout.terminations[1, 0] = True
+    rollout.values[:] = 0.5
+    rollout.real[:] = True
+    return rollout
+
+
 def register_counting_env() -> None:
     if COUNTING_ENV_ID not in gym.registry:
         gym.register(COUNTING_ENV_ID, entry_point=CountingEnv)
@@ -70,6 +81,18 @@ def scalar_tags(run_dir: str) -> set[str]:
 def text_tags(run_dir: str) -> set[str]:
     # add_text is stored as a tensor summary with the text plugin
     return {tag.split("/")[0] for tag in read_events(run_dir).Tags()["tensors"]}
+
+
+TIME_SHARES = ("charts/time_env", "charts/time_act", "charts/time_update")
+
+
+def assert_time_shares(run_dir: str) -> None:
+    """The logged phase shares are fractions of the wall time, each measured (env, acting and the
+    update all take time), and together never more than the whole."""
+    events = read_events(run_dir)
+    shares = np.array([[event.value for event in events.Scalars(tag)] for tag in TIME_SHARES])
+    assert shares.shape[1] >= 1
+    assert (shares > 0).all() and (shares.sum(axis=0) <= 1.0 + 1e-6).all(), shares
 
 
 def run_script(name: str, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -137,6 +160,15 @@ def assert_marked_completed(summary: dict) -> None:
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json.partial"))
 
 
+def assert_presets_are_valid(script, prefix: str) -> None:
+    """Every preset passes the script's checks, names its runs after its key, and says whether it
+    is the report's both in its field (which the sweeps read) and in its description (the help)."""
+    for name, preset in script.PRESETS.items():
+        script.check_args(preset.args)
+        assert preset.description and preset.args.exp_name == f"{prefix}-{name}"
+        assert preset.from_report != preset.description.startswith("beyond the report"), name
+
+
 def measured_seeds(case: str) -> dict[str, dict]:
     """{seed: statistics} that benchmarks/learning_bars.py measured for a learning test's case
     ('ddqn:cartpole', ...): the evidence its bars are set against."""
@@ -150,6 +182,6 @@ def assert_seed_determines_run(script, make_args, model_key: str) -> None:
 
     first, second, other = (script.main(make_args(seed)) for seed in ("3", "3", "4"))
     assert first["episode_returns"] == second["episode_returns"]
-    for a, b in zip(first[model_key].parameters(), second[model_key].parameters()):
+    for a, b in zip(first["objects"][model_key].parameters(), second["objects"][model_key].parameters()):
         assert torch.equal(a, b)
     assert first["episode_returns"] != other["episode_returns"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_marked_completed, assert_seed_determines_run,
+from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_presets_are_valid, assert_time_shares, assert_marked_completed, assert_seed_determines_run,
                      interrupt_run, measured_seeds, read_events, run_script, scalar_tags, text_tags)
 
 TAGS = {
@@ -21,6 +21,9 @@ TAGS = {
     "losses/td_loss",
     "losses/q_values",
     "charts/episodic_return_by_episode",
+    "charts/time_env",
+    "charts/time_act",
+    "charts/time_update",
 }
 
 
@@ -149,7 +152,7 @@ def test_autoreset_boundaries_match_a_hand_count(ddqn, tmp_path, vector_mode):
     assert summary["episode_steps"] == [6, 7, 12, 15, 18, 23]
     assert (summary["best_recent_return"], summary["best_recent_return_episode"],
             summary["best_recent_return_step"]) == (8.0, 6, 23)
-    obs, next_obs, rewards, terminations = stored_transitions(summary["replay_buffer"])
+    obs, next_obs, rewards, terminations = stored_transitions(summary["objects"]["replay_buffer"])
     assert len(obs) == 23
     np.testing.assert_array_equal(next_obs[:, :2], obs[:, :2])  # same env, same episode
     np.testing.assert_array_equal(next_obs[:, 2], obs[:, 2] + 1)  # one step on: never a reset
@@ -161,7 +164,7 @@ def test_truncation_is_stored_as_not_terminal(ddqn, tmp_path):
     # a time limit of 3 cuts env 1's 4-step episodes: truncated, so its flag stays 0
     summary = ddqn.main(counting_args(ddqn, tmp_path, max_episode_steps=3, total_episodes=4))
     assert summary["episode_returns"] == [6.0, 6.0, 6.0, 6.0]
-    obs, next_obs, _, terminations = stored_transitions(summary["replay_buffer"])
+    obs, next_obs, _, terminations = stored_transitions(summary["objects"]["replay_buffer"])
     ends = next_obs[:, 2] == 3
     np.testing.assert_array_equal(terminations[ends], next_obs[ends, 0] == 3)
     assert terminations[ends].sum() == 2 and (~terminations[ends].astype(bool)).sum() == 2
@@ -209,7 +212,7 @@ def test_diagnosis_presets_change_one_field_of_the_lunarlander_setting(ddqn, pre
     changed = {f.name: getattr(args, f.name) for f in dataclasses.fields(args)
                if f.name != "exp_name" and getattr(args, f.name) != getattr(best, f.name)}
     assert changed == DIAGNOSES[preset]
-    assert ddqn.PRESETS[preset][0].startswith("beyond the report")
+    assert not ddqn.PRESETS[preset].from_report
 
 
 @pytest.mark.parametrize("preset", sorted(REPORT_PRESETS))
@@ -220,9 +223,8 @@ def test_report_presets_parse_to_the_reports_values(ddqn, preset):
 
 def test_every_preset_is_known_and_valid(ddqn):
     assert set(ddqn.PRESETS) == set(REPORT_PRESETS) | {"cartpole-fast", "lunarlander-fast"} | set(DIAGNOSES)
-    for name, (description, args) in ddqn.PRESETS.items():
-        ddqn.check_args(args)
-        assert description and args.exp_name == f"ddqn-{name}"
+    assert_presets_are_valid(ddqn, "ddqn")
+    assert {name for name, preset in ddqn.PRESETS.items() if preset.from_report} == set(REPORT_PRESETS)
 
 
 def test_no_preset_means_cartpole_and_flags_override(ddqn):
@@ -236,8 +238,8 @@ def test_help_lists_every_preset_with_its_description(ddqn, capsys):
         ddqn.cli(["--help"])
     assert exit_info.value.code == 0
     out = " ".join(capsys.readouterr().out.split())
-    for name, (description, _) in ddqn.PRESETS.items():
-        assert name in out and " ".join(description.split())[:40] in out
+    for name, preset in ddqn.PRESETS.items():
+        assert name in out and " ".join(preset.description.split())[:40] in out
 
 
 BAD_INPUTS = [
@@ -292,6 +294,7 @@ def test_short_run_writes_every_tag(ddqn, tmp_path, vector_mode):
     assert by_episode == list(range(1, summary["episodes"] + 1))
     returns = [event.value for event in events.Scalars("charts/episodic_return")]
     assert returns == pytest.approx(summary["episode_returns"])
+    assert_time_shares(summary["run_dir"])
     assert_marked_completed(summary)
 
 
@@ -312,7 +315,7 @@ def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
     loaded = ddqn.QNetwork(4, 2, 64)
     loaded.load_state_dict(torch.load(summary["model_path"]))
     x = torch.randn(5, 4)
-    torch.testing.assert_close(loaded(x), summary["q_network"](x))
+    torch.testing.assert_close(loaded(x), summary["objects"]["q_network"](x))
     assert len(summary["eval_returns"]) == 3
     assert len(read_events(summary["run_dir"]).Scalars("eval/episodic_return")) == 3
     with open(os.path.join(summary["run_dir"], "completed.json")) as f:

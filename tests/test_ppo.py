@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_marked_completed, assert_seed_determines_run,
-                     interrupt_run, measured_seeds, read_events, scalar_tags, text_tags)
+from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_marked_completed, assert_presets_are_valid,
+                     assert_seed_determines_run, assert_time_shares, hand_built_rollout, interrupt_run, measured_seeds,
+                     read_events, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
     "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
-    "losses/explained_variance",
+    "losses/explained_variance", "charts/time_env", "charts/time_act", "charts/time_update",
 }
 
 F, T = False, True
@@ -84,6 +85,21 @@ def test_gae_with_lambda_1_is_the_monte_carlo_advantage(ppo):
         np.testing.assert_allclose(gae, mc)
 
 
+def test_returns_and_advantages_of_a_hand_built_rollout(ppo):
+    rollout, last_values = hand_built_rollout(ppo), np.array([4.0])
+    # the report's: rewards-to-go 2, 2, 3 (the end cuts the last episode with no bootstrap), normalised
+    args = dataclasses.replace(ppo.Args(), gamma=0.5)
+    returns, advantages = ppo.returns_and_advantages(rollout, last_values, args)
+    expected = ppo.normalize(np.array([2.0, 2.0, 3.0]))
+    np.testing.assert_allclose(returns[:, 0], expected)
+    np.testing.assert_allclose(advantages[:, 0], expected - 0.5)
+    # GAE with lambda 1, the cut bootstrapped: A = 1 + 0.5 x 0.5 - 0.5 + 0.5 x 1.5, 2 - 0.5, 3 + 0.5 x 4 - 0.5
+    args = dataclasses.replace(args, gae_lambda=1.0, bootstrap_truncated=True)
+    returns, advantages = ppo.returns_and_advantages(rollout, last_values, args)
+    np.testing.assert_allclose(advantages[:, 0], [1.5, 1.5, 4.5])
+    np.testing.assert_allclose(returns[:, 0], [2.0, 2.0, 5.0])
+
+
 def test_returns_normalisation(ppo):
     normalised = ppo.normalize(np.array([1.0, 2.0, 3.0, 6.0]))
     assert normalised.mean() == pytest.approx(0.0) and normalised.std() == pytest.approx(1.0, abs=1e-6)
@@ -119,7 +135,7 @@ def test_numpy_policy_matches_the_torch_agent(ppo):
     policy = ppo.NumpyPolicy(agent, seed=0)
     obs = np.random.default_rng(1).normal(size=(64, 3)).astype(np.float32)
     actions, logprobs, values = policy.act(obs)
-    torch_logprobs, _, torch_values = agent.evaluate(torch.from_numpy(obs), torch.from_numpy(actions))
+    torch_logprobs, _, torch_values = agent.policy_and_value(torch.from_numpy(obs), torch.from_numpy(actions))
     np.testing.assert_allclose(logprobs, torch_logprobs.detach().numpy(), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(values, torch_values.detach().numpy(), rtol=1e-5, atol=1e-6)
 
@@ -201,10 +217,9 @@ def test_report_presets_parse_to_the_reports_values(ppo, preset):
 
 def test_every_preset_is_known_and_valid(ppo):
     assert set(ppo.PRESETS) == set(REPORT_PRESETS) | {"lunarlander-fast"}
-    for name, (description, args) in ppo.PRESETS.items():
-        ppo.check_args(args)
-        assert description and args.exp_name == f"ppo-{name}"
-    assert "300" in ppo.PRESETS["lunarlander"][0] and "900" in ppo.PRESETS["lunarlander"][0]
+    assert_presets_are_valid(ppo, "ppo")
+    assert {name for name, preset in ppo.PRESETS.items() if not preset.from_report} == {"cartpole", "lunarlander-fast"}
+    assert "300" in ppo.PRESETS["lunarlander"].description and "900" in ppo.PRESETS["lunarlander"].description
 
 
 def test_no_preset_means_lunarlander_and_flags_override(ppo):
@@ -252,6 +267,7 @@ def test_short_run_writes_every_tag(ppo, tmp_path, vector_mode):
     assert "hyperparameters" in text_tags(summary["run_dir"])
     returns = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/episodic_return")]
     assert returns == pytest.approx(summary["episode_returns"])
+    assert_time_shares(summary["run_dir"])
     assert_marked_completed(summary)
 
 
@@ -261,7 +277,7 @@ def test_beyond_the_report_flags_run(ppo, tmp_path):
                                   "--norm-reward", "--num-minibatches", "4", "--save-model", "--eval-episodes", "2"))
     lrs = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/actor_learning_rate")]
     assert lrs == pytest.approx([3e-4, 1.5e-4])  # annealed linearly over the 2 updates
-    saved = torch.load(summary["model_path"], weights_only=False)
+    saved = torch.load(summary["model_path"], weights_only=True)
     assert saved["obs_rms"]["count"] > 1700 and len(summary["eval_returns"]) == 2
 
 

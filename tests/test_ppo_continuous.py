@@ -2,19 +2,20 @@
 and short runs. The returns, advantages and loss are the same functions as in ppo.py, checked
 in test_ppo.py; here they are checked to agree."""
 
+import dataclasses
 import os
 
 import numpy as np
 import pytest
 import torch
 
-from helpers import (assert_cli_error, assert_marked_completed, assert_seed_determines_run, interrupt_run,
-                     read_events, scalar_tags, text_tags)
+from helpers import (assert_cli_error, assert_marked_completed, assert_presets_are_valid, assert_seed_determines_run,
+                     assert_time_shares, hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
     "charts/action_std", "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
-    "losses/clipfrac", "losses/explained_variance",
+    "losses/clipfrac", "losses/explained_variance", "charts/time_env", "charts/time_act", "charts/time_update",
 }
 
 
@@ -27,7 +28,7 @@ def test_std_schedule_at_chosen_steps(ppo_continuous, step, std):
 def test_gaussian_log_prob_and_entropy_match_torch(ppo_continuous):
     agent = ppo_continuous.Agent(3, 2, 8, learn_std=False, action_std_init=0.6)
     obs, actions = torch.randn(5, 3), torch.randn(5, 2)
-    logprobs, entropy, _ = agent.evaluate(obs, actions, 0.4)
+    logprobs, entropy, _ = agent.policy_and_value(obs, actions, 0.4)
     reference = torch.distributions.Normal(agent.actor(obs), 0.4)
     torch.testing.assert_close(logprobs, reference.log_prob(actions).sum(-1))
     torch.testing.assert_close(entropy, reference.entropy().sum(-1))
@@ -40,7 +41,7 @@ def test_numpy_policy_matches_the_torch_agent(ppo_continuous, learn_std):
     policy = ppo_continuous.NumpyPolicy(agent, seed=0)
     obs = np.random.default_rng(1).normal(size=(4000, 3)).astype(np.float32)
     actions, logprobs, values = policy.act(obs, 0.3)
-    torch_logprobs, _, torch_values = agent.evaluate(torch.from_numpy(obs), torch.from_numpy(actions), 0.3)
+    torch_logprobs, _, torch_values = agent.policy_and_value(torch.from_numpy(obs), torch.from_numpy(actions), 0.3)
     np.testing.assert_allclose(logprobs, torch_logprobs.detach().numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(values, torch_values.detach().numpy(), rtol=1e-5, atol=1e-6)
     noise = (actions - agent.actor(torch.from_numpy(obs)).detach().numpy()) / (0.5 if learn_std else 0.3)
@@ -50,7 +51,7 @@ def test_numpy_policy_matches_the_torch_agent(ppo_continuous, learn_std):
 def test_learned_std_starts_at_its_init_and_gets_gradients(ppo_continuous):
     agent = ppo_continuous.Agent(3, 2, 8, learn_std=True, action_std_init=0.5)
     torch.testing.assert_close(agent.std(0.123), torch.full((2,), 0.5))
-    logprobs, entropy, _ = agent.evaluate(torch.randn(4, 3), torch.randn(4, 2), 0.123)
+    logprobs, entropy, _ = agent.policy_and_value(torch.randn(4, 3), torch.randn(4, 2), 0.123)
     (logprobs.sum() + entropy.sum()).backward()
     assert agent.log_std.grad is not None and agent.log_std.grad.abs().sum() > 0
 
@@ -97,6 +98,18 @@ def test_returns_functions_agree_with_ppo(ppo, ppo_continuous):
             ppo_continuous.gae_advantages(rewards, values, terminations, truncations, next_values, 0.9, 0.8, bootstrap))
 
 
+@pytest.mark.parametrize("gae_lambda", [None, 0.8])
+def test_returns_and_advantages_agree_with_ppo(ppo, ppo_continuous, gae_lambda):
+    fields = dict(gamma=0.9, gae_lambda=gae_lambda, bootstrap_truncated=gae_lambda is not None)
+    last_values = np.array([4.0])
+    discrete = ppo.returns_and_advantages(hand_built_rollout(ppo), last_values,
+                                          dataclasses.replace(ppo.Args(), **fields))
+    continuous = ppo_continuous.returns_and_advantages(hand_built_rollout(ppo_continuous, 2), last_values,
+                                                       dataclasses.replace(ppo_continuous.Args(), **fields))
+    for a, b in zip(discrete, continuous):
+        np.testing.assert_array_equal(a, b)
+
+
 BIPEDALWALKER = dict(env_id="BipedalWalker-v3", update_epochs=80, update_timesteps=6000, max_episode_steps=1500,
                      total_timesteps=3_000_000, action_std_init=0.6, action_std_decay_rate=0.05, action_std_min=0.1,
                      action_std_decay_freq=250_000, clip_coef=0.2, gamma=0.99, actor_learning_rate=3e-4,
@@ -120,9 +133,8 @@ def test_report_presets_parse_to_the_reports_values(ppo_continuous, preset):
 
 def test_every_preset_is_known_and_valid(ppo_continuous):
     assert set(ppo_continuous.PRESETS) == set(REPORT_PRESETS) | {"bipedalwalker-fast"}
-    for name, (description, args) in ppo_continuous.PRESETS.items():
-        ppo_continuous.check_args(args)
-        assert description and args.exp_name == f"ppo-{name}"
+    assert_presets_are_valid(ppo_continuous, "ppo")
+    assert {name for name, preset in ppo_continuous.PRESETS.items() if preset.from_report} == set(REPORT_PRESETS)
     assert ppo_continuous.cli([]) == ppo_continuous.cli(["bipedalwalker"])
 
 
@@ -162,6 +174,7 @@ def test_short_run_writes_every_tag(ppo_continuous, tmp_path, vector_mode):
     assert "hyperparameters" in text_tags(summary["run_dir"])
     stds = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/action_std")]
     assert stds == pytest.approx([0.6, 0.55])  # the std at the end of each rollout
+    assert_time_shares(summary["run_dir"])
     assert_marked_completed(summary)
 
 
@@ -179,7 +192,7 @@ def test_learned_std_and_the_other_flags_run(ppo_continuous, tmp_path):
                                                 "--anneal-lr",
                                                 "--max-grad-norm", "0.5", "--num-minibatches", "4", "--save-model",
                                                 "--eval-episodes", "1"))
-    saved = torch.load(summary["model_path"], weights_only=False)
+    saved = torch.load(summary["model_path"], weights_only=True)
     assert "log_std" in saved["agent"] and saved["obs_rms"] is not None
     assert len(summary["eval_returns"]) == 1
 

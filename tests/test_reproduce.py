@@ -216,9 +216,9 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
 def test_a_variation_names_the_hyperparameter_it_changes(ddqn, ppo):
     assert plot.best_of("cartpole-buffer-500", list(ddqn.PRESETS)) == "cartpole"
     assert plot.best_of("cartpole", list(ddqn.PRESETS)) is None
-    found = plot.changes(ddqn.PRESETS["cartpole-train-freq-10"][1], ddqn.PRESETS["cartpole"][1])
+    found = plot.changes(ddqn.PRESETS["cartpole-train-freq-10"].args, ddqn.PRESETS["cartpole"].args)
     assert plot.describe(found) == "train_frequency=10 (best: 4)"
-    found = plot.changes(ppo.PRESETS["lunarlander-actor-lr-3e-3"][1], ppo.PRESETS["lunarlander"][1])
+    found = plot.changes(ppo.PRESETS["lunarlander-actor-lr-3e-3"].args, ppo.PRESETS["lunarlander"].args)
     assert plot.describe(found) == "actor_learning_rate=0.003 (best: 0.0003)"
 
 
