@@ -23,8 +23,7 @@ from typing import Callable
 import numpy as np
 import tyro
 
-from common import RUNS_DIR
-from plot import Run, final_return, load_sweeps, trailing_mean
+from common import RUNS_DIR, Run, final_return, load_sweeps, mean_std, trailing_mean
 
 REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
 
@@ -74,11 +73,6 @@ def mean_curve_peak(runs: list[Run], window: int = 100) -> float:
 
 
 # --- tests -------------------------------------------------------------------------------------
-
-
-def mean_std(values: list[float]) -> str:
-    """Mean +/- std over seeds, the std as table.md gives it (the standard errors use n - 1)."""
-    return f"{np.mean(values):.1f} +/- {np.std(values):.1f}"
 
 
 def against_best(values: list[float], best: list[float], direction: int, what: str) -> tuple[str, str]:

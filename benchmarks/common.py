@@ -1,12 +1,17 @@
-"""Helpers shared by the benchmarks: load a single-file script as a module, summarise runs."""
+"""What the benchmarks share: the scripts (loaded as modules, named in 'script:preset' cases),
+the one way to read runs back (a run folder's TensorBoard events and completed.json, a sweep's
+finished runs), the summaries every table uses, and the one way to stop on bad input."""
 
 from __future__ import annotations
 
 import functools
+import glob
 import importlib.util
 import itertools
+import json
 import os
 import sys
+from dataclasses import dataclass, field
 from types import ModuleType
 
 import numpy as np
@@ -15,6 +20,22 @@ _fresh_count = itertools.count()
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS_DIR = os.path.join(ROOT, "cleanrl_style")
 RUNS_DIR = os.path.join(ROOT, "runs")  # the sweeps' home, wherever the benchmarks are started from
+SCRIPTS = ("ddqn", "ppo", "ppo_continuous")
+RETURN_TAG = "charts/episodic_return"
+
+
+def fail(prog: str, message: str) -> None:
+    """Bad input: one line on stderr and exit status 2, before anything runs."""
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def parse_case(entry: str) -> tuple[str, str]:
+    """'script:preset' -> (script, preset); ValueError naming the scripts otherwise."""
+    script, _, preset = entry.partition(":")
+    if script not in SCRIPTS or not preset:
+        raise ValueError(f"'{entry}' is not script:preset with script one of {', '.join(SCRIPTS)}")
+    return script, preset
 
 
 def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) -> ModuleType:
@@ -36,6 +57,99 @@ def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) ->
 def script_presets(name: str, directory: str = SCRIPTS_DIR) -> dict:
     """The PRESETS of <directory>/<name>.py, {name: Preset(description, args, from_report)}, imported once."""
     return load_script(name, fresh=True, directory=directory).PRESETS
+
+
+
+
+# --- reading runs back ---------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    """One finished run: its returns in the order the episodes ended, with the env step and
+    the wall seconds at which each ended, and the script's summary (completed.json)."""
+
+    returns: np.ndarray
+    steps: np.ndarray
+    seconds: np.ndarray
+    summary: dict = field(default_factory=dict)
+
+
+
+def read_events(run_dir: str):
+    """Every scalar and tensor event of a run folder, through tensorboard's own reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0, "tensors": 0})  # 0: keep every event
+    accumulator.Reload()
+    return accumulator
+
+
+def read_run(run_dir: str) -> Run:
+    """Read a run folder's episodic returns with tensorboard's own event reader. The seconds are
+    the script's own (completed.json's episode_seconds, from its start) where it wrote them, else
+    the events' wall times from the first event's."""
+    accumulator = read_events(run_dir)
+    events = accumulator.Scalars(RETURN_TAG) if RETURN_TAG in accumulator.Tags()["scalars"] else []
+    start = accumulator.FirstEventTimestamp() if events else 0.0
+    summary = {}
+    if os.path.exists(os.path.join(run_dir, "completed.json")):
+        with open(os.path.join(run_dir, "completed.json")) as f:
+            summary = json.load(f)
+    seconds = summary.get("episode_seconds")
+    if seconds is None or len(seconds) != len(events):
+        seconds = [e.wall_time - start for e in events]
+    return Run(
+        returns=np.array([e.value for e in events], dtype=np.float64),
+        steps=np.array([e.step for e in events], dtype=np.int64),
+        seconds=np.array(seconds, dtype=np.float64),
+        summary=summary,
+    )
+
+
+def load_sweep(runs_root: str, sweep: str) -> dict[tuple[str, str], list[Run]]:
+    """{(script, preset): [Run per finished seed]} of a sweep; unfinished runs are left out."""
+    runs: dict[tuple[str, str], list[Run]] = {}
+    pattern = os.path.join(glob.escape(os.path.join(runs_root, sweep)), "*", "*", "seed-*", "*", "completed.json")
+    for marker in sorted(glob.glob(pattern)):
+        run_dir = os.path.dirname(marker)
+        preset_dir = os.path.dirname(os.path.dirname(run_dir))
+        key = (os.path.basename(os.path.dirname(preset_dir)), os.path.basename(preset_dir))
+        runs.setdefault(key, []).append(read_run(run_dir))
+    return runs
+
+
+
+def load_sweeps(runs_root: str, sweeps: list[str]) -> dict[tuple[str, str], list[Run]]:
+    """The finished runs of several sweeps; a preset in two comes from the first named."""
+    runs: dict[tuple[str, str], list[Run]] = {}
+    for sweep in sweeps:
+        for key, seeds in load_sweep(runs_root, sweep).items():
+            runs.setdefault(key, seeds)
+    return runs
+
+
+
+# --- summaries -------------------------------------------------------------------------------
+
+
+def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last `window` values at each index (fewer at the start)."""
+    sums = np.cumsum(np.insert(np.asarray(x, dtype=np.float64), 0, 0.0))
+    counts = np.minimum(np.arange(1, len(x) + 1), window)
+    return (sums[1:] - sums[np.arange(1, len(x) + 1) - counts]) / counts
+
+
+
+def final_return(run: Run, window: int = 100) -> float:
+    """The mean of the last `window` episodes' returns (nan without episodes)."""
+    return float(np.mean(run.returns[-window:])) if len(run.returns) else float("nan")
+
+
+
+def mean_std(values: list[float]) -> str:
+    """Mean +/- std over seeds (numpy's std, n in the denominator), as every table gives it."""
+    return f"{np.mean(values):.1f} +/- {np.std(values):.1f}"
 
 
 def seconds_to_reach(returns: list[float], seconds: list[float], threshold: float, window: int = 100) -> float | None:

@@ -25,9 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import tyro
 
-import plot
 import reproduce
-from common import RUNS_DIR, load_script
+from common import RUNS_DIR, load_script, read_run
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 FULL_LENGTH = 500  # CartPole-v1's time limit; its reward is 1 a step, so a return of 500 is a full episode
@@ -80,14 +79,14 @@ def measure(config: Config, case: Case) -> dict:
     sweep = reproduce.Config(sweep=case.sweep, presets=[case.preset], seeds=config.seeds, workers=config.workers,
                              runs_root=config.runs_root, extra=case.extra)
     jobs = reproduce.plan(sweep)
-    if reproduce.report(reproduce.sweep(sweep, jobs), sweep) != 0:
+    if reproduce.print_outcome(reproduce.sweep(sweep, jobs), sweep) != 0:
         raise SystemExit(1)
     script = case.preset.split(":")[0]
     best_recent_mean = load_script(script).best_recent_mean
     statistics = {}
     for job in jobs:
         (run_dir,) = reproduce.completed_runs(job.job_dir)
-        run = plot.read_run(run_dir)
+        run = read_run(run_dir)
         statistics[job.seed] = seed_statistics(run.returns, run.steps, best_recent_mean)
     return statistics
 

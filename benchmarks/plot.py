@@ -8,27 +8,28 @@ variation's figure (a preset named <best>-<change>) also draws the best setting 
 title names the hyperparameter that differs. Where the sweep has a -fast preset, one figure per
 env puts it beside the report's best, against environment steps and against wall seconds.
 table.md and table.csv: per preset, the final return (the mean of the last 100 episodes of each
-seed; mean +/- std over seeds), the steps, the episodes and the wall time.
+seed; mean +/- std over seeds), the steps, the episodes, the wall time, and the wall seconds until
+the 100-episode mean first reached the env's solved level (CartPole 475, LunarLander 200,
+BipedalWalker 300).
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
-import glob
-import json
 import os
-import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 import tyro
 
-from common import RUNS_DIR, SCRIPTS_DIR, script_presets
+from common import (RUNS_DIR, SCRIPTS_DIR, Run, fail, final_return, load_sweeps, script_presets, seconds_to_reach,
+                    trailing_mean)
 
-RETURN_TAG = "charts/episodic_return"
 X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}
 TITLES = {"ddqn": "DDQN", "ppo": "PPO", "ppo_continuous": "PPO (continuous)"}
+# the 100-episode mean that counts as solving an env, for the table's time to reach it
+SOLVED = {"CartPole-v1": 475.0, "LunarLander-v3": 200.0, "BipedalWalker-v3": 300.0}
 
 
 @dataclass
@@ -45,61 +46,6 @@ class Config:
     """the final return is the mean of this many last episodes"""
     scripts_dir: str = SCRIPTS_DIR
     """the folder of the scripts (for their presets' hyperparameters)"""
-
-
-@dataclass
-class Run:
-    """One finished run: its returns in the order the episodes ended, with the env step and
-    the wall seconds at which each ended, and the script's summary (completed.json)."""
-
-    returns: np.ndarray
-    steps: np.ndarray
-    seconds: np.ndarray
-    summary: dict = field(default_factory=dict)
-
-
-def read_run(run_dir: str) -> Run:
-    """Read a run folder's episodic returns with tensorboard's own event reader."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0})  # 0: keep every event
-    accumulator.Reload()
-    events = accumulator.Scalars(RETURN_TAG) if RETURN_TAG in accumulator.Tags()["scalars"] else []
-    start = accumulator.FirstEventTimestamp() if events else 0.0
-    summary = {}
-    if os.path.exists(os.path.join(run_dir, "completed.json")):
-        with open(os.path.join(run_dir, "completed.json")) as f:
-            summary = json.load(f)
-    return Run(
-        returns=np.array([e.value for e in events], dtype=np.float64),
-        steps=np.array([e.step for e in events], dtype=np.int64),
-        seconds=np.array([e.wall_time - start for e in events], dtype=np.float64),
-        summary=summary,
-    )
-
-
-def load_sweep(runs_root: str, sweep: str) -> dict[tuple[str, str], list[Run]]:
-    """{(script, preset): [Run per finished seed]} of a sweep; unfinished runs are left out."""
-    runs: dict[tuple[str, str], list[Run]] = {}
-    pattern = os.path.join(glob.escape(os.path.join(runs_root, sweep)), "*", "*", "seed-*", "*", "completed.json")
-    for marker in sorted(glob.glob(pattern)):
-        run_dir = os.path.dirname(marker)
-        preset_dir = os.path.dirname(os.path.dirname(run_dir))
-        key = (os.path.basename(os.path.dirname(preset_dir)), os.path.basename(preset_dir))
-        runs.setdefault(key, []).append(read_run(run_dir))
-    return runs
-
-
-def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
-    """Mean of the last `window` values at each index (fewer at the start)."""
-    sums = np.cumsum(np.insert(np.asarray(x, dtype=np.float64), 0, 0.0))
-    counts = np.minimum(np.arange(1, len(x) + 1), window)
-    return (sums[1:] - sums[np.arange(1, len(x) + 1) - counts]) / counts
-
-
-def final_return(run: Run, window: int = 100) -> float:
-    """The mean of the last `window` episodes' returns (nan without episodes)."""
-    return float(np.mean(run.returns[-window:])) if len(run.returns) else float("nan")
 
 
 def curve(runs: list[Run], x: str, smooth: int, points: int = 200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -207,20 +153,34 @@ def save(fig, folder: str, name: str) -> str:
 
 
 def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
-    """One row per preset: seeds, final return (mean +/- std over seeds), steps, episodes, wall seconds."""
+    """One row per preset: seeds, final return (mean +/- std over seeds), steps, episodes, wall
+    seconds, and the wall seconds at which the 100-episode mean first reached the env's SOLVED level
+    (the mean over the seeds that reached it, and how many did)."""
     rows = []
     for (script, preset), seeds in sorted(runs.items()):
         finals = [final_return(run, config.final_window) for run in seeds]
         seconds = [run.summary.get("seconds", float("nan")) for run in seeds]
         env_id = script_presets(script, config.scripts_dir)[preset].args.env_id
+        level = SOLVED.get(env_id)
+        reached = [] if level is None else [
+            s for run in seeds if (s := seconds_to_reach(run.returns, run.seconds, level)) is not None]
         rows.append({
             "script": script, "preset": preset, "env_id": env_id, "seeds": len(seeds),
             "final_return_mean": round(float(np.mean(finals)), 1), "final_return_std": round(float(np.std(finals)), 1),
             "steps": int(np.mean([run.summary.get("global_step", run.steps[-1] if len(run.steps) else 0) for run in seeds])),
             "episodes": int(np.mean([len(run.returns) for run in seeds])),
             "wall_seconds": round(float(np.mean(seconds)), 1),
+            "solved_at": SOLVED.get(env_id, ""), "seeds_solved": len(reached),
+            "seconds_to_solve": round(float(np.mean(reached)), 1) if reached else "",
         })
     return rows
+
+
+def solved_text(row: dict) -> str:
+    if row["solved_at"] == "":
+        return "-"
+    reached = f"{row['seconds_to_solve']:.0f} s" if row["seeds_solved"] else "never"
+    return f"{row['solved_at']:g}: {reached} ({row['seeds_solved']}/{row['seeds']} seeds)"
 
 
 def write_table(rows: list[dict], folder: str) -> list[str]:
@@ -230,30 +190,20 @@ def write_table(rows: list[dict], folder: str) -> list[str]:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["script"])
         writer.writeheader()
         writer.writerows(rows)
-    lines = ["| script | preset | env | seeds | final return (last 100 episodes) | steps | episodes | wall s |",
-             "|-|-|-|-|-|-|-|-|"]
+    lines = ["| script | preset | env | seeds | final return (last 100 episodes) | steps | episodes | wall s "
+             "| s to reach the solved level |", "|-|-|-|-|-|-|-|-|-|"]
     lines += [f"| {r['script']} | {r['preset']} | {r['env_id']} | {r['seeds']} | "
               f"{r['final_return_mean']:.1f} +/- {r['final_return_std']:.1f} | {r['steps']} | {r['episodes']} | "
-              f"{r['wall_seconds']:.0f} |" for r in rows]
+              f"{r['wall_seconds']:.0f} | {solved_text(r)} |" for r in rows]
     with open(md_path, "w") as f:
         f.write("\n".join(lines) + "\n")
     return [md_path, csv_path]
 
 
-def load_sweeps(runs_root: str, sweeps: list[str]) -> dict[tuple[str, str], list[Run]]:
-    """The finished runs of several sweeps; a preset in two comes from the first named."""
-    runs: dict[tuple[str, str], list[Run]] = {}
-    for sweep in sweeps:
-        for key, seeds in load_sweep(runs_root, sweep).items():
-            runs.setdefault(key, seeds)
-    return runs
-
-
 def main(config: Config) -> list[str]:
     runs = load_sweeps(config.runs_root, config.sweeps)
     if not runs:
-        print(f"plot.py: error: no finished runs of {', '.join(config.sweeps)} under {config.runs_root}", file=sys.stderr)
-        sys.exit(2)
+        fail("plot.py", f"no finished runs of {', '.join(config.sweeps)} under {config.runs_root}")
     written = figures(runs, config) + write_table(table(runs, config), config.output)
     for path in written:
         print(path)

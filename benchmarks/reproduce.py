@@ -25,14 +25,13 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Literal
 
 import tyro
 
-from common import RUNS_DIR, SCRIPTS_DIR, load_script, script_presets
+from common import RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, load_script, parse_case, script_presets
 
-SCRIPTS = ("ddqn", "ppo", "ppo_continuous")
 LOG_FILE = "log.txt"
 # one thread per run: several runs share the cores, and torch's threads would fight over them
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
@@ -87,11 +86,6 @@ class Job:
         return f"{self.script}:{self.preset} seed {self.seed}"
 
 
-def fail(message: str) -> None:
-    print(f"reproduce.py: error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
 def plan(config: Config) -> list[Job]:
     """The sweep's jobs, in order; raises ValueError on an unknown script, preset or flag."""
     if config.seeds < 1:
@@ -105,9 +99,7 @@ def plan(config: Config) -> list[Job]:
     sweep_dir = os.path.join(config.runs_root, config.sweep)
     jobs, modules = [], {}
     for entry in entries:
-        script, _, preset = entry.partition(":")
-        if script not in SCRIPTS or not preset:
-            raise ValueError(f"'{entry}' is not script:preset with script one of {', '.join(SCRIPTS)}")
+        script, preset = parse_case(entry)
         if script not in modules:
             modules[script] = load_script(script, fresh=True, directory=config.scripts_dir)
         if preset not in modules[script].PRESETS:
@@ -354,7 +346,7 @@ def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], obje
     return outcome
 
 
-def report(outcome: dict, config: Config) -> int:
+def print_outcome(outcome: dict, config: Config) -> int:
     """Print the failures with their logs' last lines; return the exit code."""
     for job, returncode, tail in outcome["failed"]:
         print(f"\nFAILED {job.name} (exit code {returncode}); {os.path.join(job.job_dir, LOG_FILE)} ends:", file=sys.stderr)
@@ -372,12 +364,12 @@ def main(config: Config) -> int:
         try:
             import ray  # noqa: F401
         except ImportError:
-            fail("--backend ray needs Ray: pip install -e '.[ray]'")
+            fail("reproduce.py", "--backend ray needs Ray: pip install -e '.[ray]'")
     try:
         jobs = plan(config)
     except ValueError as error:
-        fail(str(error))
-    return report(sweep(config, jobs), config)
+        fail("reproduce.py", str(error))
+    return print_outcome(sweep(config, jobs), config)
 
 
 if __name__ == "__main__":

@@ -7,11 +7,11 @@
 For each case (a script with one of its presets), vector mode and number of envs it measures, in
 one process and one after the other:
   1. the ceiling: the same vector env stepped with random actions (drawn ahead of time);
-  2. the trainer: the script's own `main` with the preset's update schedule, timed over whole
-     rollout + update cycles after a warm-up (PPO) or a fixed number of steps after learning
-     starts (DDQN); steps are counted as vector steps x envs, as for the ceiling;
-  3. where the trainer's wall time goes: env step, action selection, update (returns and
-     advantages included), logging, and the rest (storage and bookkeeping).
+  2. the trainer: the script's own `main` with the preset's update schedule, timed from its own
+     TensorBoard logs over whole rollout + update cycles after a warm-up (PPO; vector steps x
+     envs, as for the ceiling) or over env steps after learning starts (DDQN);
+  3. where the trainer's wall time goes, as the script logs it: env step, action selection,
+     update (returns and advantages included), and the rest (storage, bookkeeping, logging).
 For ddqn it also times the script's full gradient step against a bare forward + backward +
 Adam step of the same network on the same batch size.
 
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import tyro
 
-from common import load_script
+from common import fail, load_script, parse_case, read_events
 
 CASES = [
     "ddqn:cartpole", "ddqn:cartpole-fast", "ddqn:lunarlander-fast",
@@ -41,7 +41,7 @@ CASES = [
     "ppo_continuous:bipedalwalker", "ppo_continuous:bipedalwalker-fast",
 ]
 QUICK_CASES = ["ddqn:cartpole", "ppo:cartpole", "ppo_continuous:bipedalwalker-fast"]
-PHASES = ["env", "act", "update", "logging", "other"]
+PHASES = ["env", "act", "update", "other"]  # the first three logged by the scripts, other the rest
 
 
 @dataclass
@@ -65,68 +65,6 @@ class Config:
     """path prefix of the CSV, Markdown and PNG files (default: results/throughput beside this file)"""
     torch_threads: int = 1
     """torch threads in this process (the scripts' default)"""
-
-
-class Stop(Exception):
-    """Raised from the env's step once the timed window is complete."""
-
-
-class Clock:
-    """Accumulates wall time per phase, only while the window is open."""
-
-    def __init__(self):
-        self.open = False
-        self.seconds = dict.fromkeys(PHASES, 0.0)
-
-    def timed(self, phase: str, fn):
-        def wrapper(*args, **kwargs):
-            if not self.open:
-                return fn(*args, **kwargs)
-            start = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.seconds[phase] += time.perf_counter() - start
-
-        return wrapper
-
-
-class TimedVectorEnv:
-    """Wraps a vector env: times its step, opens the window at vector step `start`, and stops
-    the trainer at vector step `stop` (both counted from 0, so the window is whole cycles)."""
-
-    def __init__(self, envs, clock: Clock, start: int, stop: int):
-        self.envs, self.clock, self.start, self.stop = envs, clock, start, stop
-        self.calls = 0
-        self.window_start = self.window_end = None
-
-    def __getattr__(self, name):
-        return getattr(self.envs, name)
-
-    def step(self, actions):
-        if self.calls == self.start:
-            self.clock.open = True
-            self.window_start = time.perf_counter()
-        if self.calls == self.stop:
-            self.window_end = time.perf_counter()
-            self.clock.open = False
-            raise Stop
-        self.calls += 1
-        begin = time.perf_counter()
-        result = self.envs.step(actions)
-        if self.clock.open:
-            self.clock.seconds["env"] += time.perf_counter() - begin
-        return result
-
-
-SCRIPTS = ("ddqn", "ppo", "ppo_continuous")
-
-
-def parse_case(case: str) -> tuple[str, str]:
-    script, _, preset = case.partition(":")
-    if script not in SCRIPTS or not preset:
-        raise SystemExit(f"throughput.py: error: a case is script:preset with a script in {SCRIPTS}, got '{case}'")
-    return script, preset
 
 
 def case_args(script, preset: str, mode: str, num_envs: int, runs_dir: str, quick: bool):
@@ -164,48 +102,34 @@ def measure_ceiling(script, args, steps: int) -> float:
 
 
 def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, float]]:
-    """The trainer's env steps per second over the window, and each phase's share of it."""
-    script = load_script(name, fresh=True)  # a module of its own, patched below
-    clock = Clock()
+    """The trainer's env steps per second over a window after a warm-up, and the shares of its wall
+    time that the script itself logs (charts/time_env, time_act, time_update; `other` is the rest:
+    storage, bookkeeping, logging, the loop). The window runs from one of the script's time logs to
+    its last: PPO logs after every update, so the window is whole rollout + update cycles counted as
+    vector steps x envs, as for the ceiling; DDQN logs every 1000 env steps, counted as it counts
+    them (autoreset steps, which store nothing, left out)."""
+    script = load_script(name)
     if hasattr(args, "update_timesteps"):  # PPO: one warm-up cycle, then whole rollout + update cycles
-        rollout = args.update_timesteps // args.num_envs
         cycles = max(1, math.ceil(min_steps / args.update_timesteps))
-        start, stop = rollout, rollout * (1 + cycles)
-        args = dataclasses.replace(args, total_timesteps=10**12)
-        script.NumpyPolicy.act = clock.timed("act", script.NumpyPolicy.act)
-        for fn in ("update_agent", "discounted_returns", "gae_advantages"):
-            setattr(script, fn, clock.timed("update", getattr(script, fn)))
-    else:  # DDQN: open the window once learning has started
-        start = math.ceil(args.learning_starts / args.num_envs) + math.ceil(1000 / args.num_envs)
-        stop = start + math.ceil(min_steps / args.num_envs)
-        args = dataclasses.replace(args, total_timesteps=10**12, total_episodes=10**9)
-        script.NumpyQNetwork.__call__ = clock.timed("act", script.NumpyQNetwork.__call__)
-        script.ReplayBuffer.sample = clock.timed("update", script.ReplayBuffer.sample)
-        script.gradient_step = clock.timed("update", script.gradient_step)
-
-    class TimedWriter(script.SummaryWriter):
-        add_scalar = clock.timed("logging", script.SummaryWriter.add_scalar)
-
-    script.SummaryWriter = TimedWriter
-    script.Progress.update = clock.timed("logging", script.Progress.update)
-    made = {}
-    make_vector_env = script.make_vector_env
-
-    def make_timed(args_, run_dir):
-        made["envs"] = TimedVectorEnv(make_vector_env(args_, run_dir), clock, start, stop)
-        return made["envs"]
-
-    script.make_vector_env = make_timed
-    try:
-        script.main(args)
-    except Stop:
-        pass
-    envs = made["envs"]
-    wall = envs.window_end - envs.window_start
-    shares = {phase: clock.seconds[phase] / wall for phase in PHASES[:-1]}
+        args = dataclasses.replace(args, total_timesteps=args.update_timesteps * (1 + cycles))
+    else:  # DDQN: the window opens at the first log 1000 steps after learning starts
+        start = args.learning_starts + 1000
+        args = dataclasses.replace(args, total_timesteps=start + max(min_steps, 2000), total_episodes=10**9)
+    summary = script.main(args)
+    events = read_events(summary["run_dir"])
+    logs = {phase: events.Scalars(f"charts/time_{phase}") for phase in PHASES[:-1]}
+    wall = np.array([event.wall_time for event in logs["env"]])
+    steps = np.array([event.step for event in logs["env"]])
+    first = 0 if hasattr(args, "update_timesteps") else int(np.searchsorted(steps, start))
+    durations = np.diff(wall[first:])  # each log's share is of the time since the one before
+    shares = {phase: float(np.dot([e.value for e in logs[phase][first + 1:]], durations) / durations.sum())
+              for phase in PHASES[:-1]}
     shares["other"] = 1.0 - sum(shares.values())
-    return (stop - start) * args.num_envs / wall, shares
-
+    if hasattr(args, "update_timesteps"):
+        window_steps = (len(steps) - 1 - first) * args.update_timesteps
+    else:
+        window_steps = steps[-1] - steps[first]
+    return window_steps / durations.sum(), shares
 
 def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
     """Milliseconds per gradient step: the script's (replay sampling, targets, loss, step) and a
@@ -289,9 +213,12 @@ def main(config: Config) -> list[dict]:
     ceiling_steps = 500 if config.quick else config.ceiling_steps
     floor_iterations = 50 if config.quick else config.floor_iterations
     for case in cases:
-        name, preset = parse_case(case)
+        try:
+            name, preset = parse_case(case)
+        except ValueError as error:
+            fail("throughput.py", str(error))
         if preset not in load_script(name).PRESETS:
-            raise SystemExit(f"throughput.py: error: {name}.py has no preset '{preset}'")
+            fail("throughput.py", f"{name}.py has no preset '{preset}'")
 
     rows, floors = [], []
     runs_dir = tempfile.mkdtemp(prefix="throughput-runs-")
@@ -330,8 +257,8 @@ def write(rows: list[dict], floors: list[dict], output: str) -> None:
         f"Measured on {os.cpu_count()} CPU cores, torch {torch.__version__}, one torch thread. "
         "Steps are vector steps x envs for both columns; shares are of the trainer's wall time.",
         "",
-        "| case | env | mode | envs | ceiling SPS | trainer SPS | trainer/ceiling | env | act | update | logging | other |",
-        "|-|-|-|-|-|-|-|-|-|-|-|-|",
+        "| case | env | mode | envs | ceiling SPS | trainer SPS | trainer/ceiling | env | act | update | other |",
+        "|-|-|-|-|-|-|-|-|-|-|-|",
     ]
     for row in rows:
         shares = " | ".join(f"{100 * row[f'{phase}_share']:.0f}%" for phase in PHASES)

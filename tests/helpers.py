@@ -5,12 +5,18 @@ from __future__ import annotations
 import glob
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
 
 import gymnasium as gym
 import numpy as np
+import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import common  # benchmarks/, put on the path by conftest.py
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COUNTING_ENV_ID = "CountingEnv-v0"
@@ -68,10 +74,9 @@ def event_file(run_dir: str) -> str:
 
 
 def read_events(run_dir: str) -> EventAccumulator:
-    """Every scalar and text event of a run, through tensorboard's own reader."""
-    accumulator = EventAccumulator(event_file(run_dir), size_guidance={"scalars": 0, "tensors": 0})
-    accumulator.Reload()
-    return accumulator
+    """Every scalar and text event of a run (which must have written one event file)."""
+    event_file(run_dir)
+    return common.read_events(run_dir)
 
 
 def scalar_tags(run_dir: str) -> set[str]:
@@ -95,7 +100,7 @@ def assert_time_shares(run_dir: str) -> None:
     assert (shares > 0).all() and (shares.sum(axis=0) <= 1.0 + 1e-6).all(), shares
 
 
-def run_script(name: str, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
+def run_from_shell(name: str, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv],
         capture_output=True, text=True, timeout=timeout, cwd=ROOT,
@@ -104,8 +109,6 @@ def run_script(name: str, *argv: str, timeout: float = 120) -> subprocess.Comple
 
 def assert_cli_error(script, argv: list[str], message: str, capsys) -> None:
     """`script.cli(argv)` exits with status 2 and exactly one line on stderr that holds `message`."""
-    import pytest
-
     with pytest.raises(SystemExit) as exit_info:
         script.cli(argv)
     assert exit_info.value.code == 2
@@ -117,8 +120,6 @@ def assert_cli_error(script, argv: list[str], message: str, capsys) -> None:
 def default_sigint() -> None:
     """For Popen's preexec_fn: a child started from a shell's background job inherits SIGINT
     ignored, and Python then never raises KeyboardInterrupt; the tests' Ctrl-C needs the default."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
@@ -126,9 +127,6 @@ def interrupt_run(name: str, argv: list[str], runs_dir):
     """Start a script, send SIGINT once it prints its first progress line (from inside the training
     loop, after an episode or an update was logged), and return (exit status, stdout, stderr, run folder).
     Waiting for the line rather than a fixed time keeps the test right on a slow or loaded machine."""
-    import signal
-    import threading
-
     process = subprocess.Popen(
         [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint,
@@ -169,17 +167,25 @@ def assert_presets_are_valid(script, prefix: str) -> None:
         assert preset.from_report != preset.description.startswith("beyond the report"), name
 
 
-def measured_seeds(case: str) -> dict[str, dict]:
-    """{seed: statistics} that benchmarks/learning_bars.py measured for a learning test's case
-    ('ddqn:cartpole', ...): the evidence its bars are set against."""
+def assert_bars_below_every_measured_seed(case: str, best_mean_bar: float, full_episodes_bar: int) -> None:
+    """A learning test's bars lie below every one of seeds 1-10 as benchmarks/learning_bars.py
+    measured them for its case ('ddqn:cartpole', ...)."""
     with open(os.path.join(ROOT, "benchmarks", "results", "learning_bars.json")) as f:
-        return json.load(f)[case]["seeds"]
+        measured = json.load(f)[case]["seeds"]
+    assert len(measured) == 10
+    assert min(s["best_recent_return"] for s in measured.values()) >= best_mean_bar
+    assert min(s["full_length_episodes"] for s in measured.values()) >= full_episodes_bar
+
+
+def assert_cartpole_learned(summary: dict, best_mean_bar: float, full_episodes_bar: int) -> None:
+    """A CartPole run's best 100-episode mean and its count of 500-step episodes reach the bars."""
+    full_length = sum(ret >= 500 for ret in summary["episode_returns"])
+    assert summary["best_recent_return"] >= best_mean_bar, summary["best_recent_return"]
+    assert full_length >= full_episodes_bar, full_length
 
 
 def assert_seed_determines_run(script, make_args, model_key: str) -> None:
     """Two runs with one seed give identical returns and weights; another seed gives other returns."""
-    import torch
-
     first, second, other = (script.main(make_args(seed)) for seed in ("3", "3", "4"))
     assert first["episode_returns"] == second["episode_returns"]
     for a, b in zip(first["objects"][model_key].parameters(), second["objects"][model_key].parameters()):

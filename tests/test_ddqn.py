@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_presets_are_valid, assert_time_shares, assert_marked_completed, assert_seed_determines_run,
-                     interrupt_run, measured_seeds, read_events, run_script, scalar_tags, text_tags)
+from helpers import (COUNTING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
+                     assert_marked_completed, assert_presets_are_valid, assert_seed_determines_run, assert_time_shares,
+                     interrupt_run, read_events, run_from_shell, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -271,7 +272,7 @@ def test_bad_input_is_one_line_and_exit_2(ddqn, capsys, argv, message):
 
 
 def test_bad_input_from_the_shell_gives_no_traceback(tmp_path):
-    result = run_script("ddqn", "cartpole", "--env-id", "NoSuchEnv-v0", "--runs-dir", str(tmp_path))
+    result = run_from_shell("ddqn", "cartpole", "--env-id", "NoSuchEnv-v0", "--runs-dir", str(tmp_path))
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         "ddqn.py: error: unknown environment id 'NoSuchEnv-v0' (not in gymnasium's registry)"]
@@ -355,15 +356,10 @@ CARTPOLE_FULL_EPISODES_BAR = 100
 
 
 def test_cartpole_bars_lie_below_every_measured_seed():
-    measured = measured_seeds("ddqn:cartpole")
-    assert len(measured) == 10
-    assert min(s["best_recent_return"] for s in measured.values()) >= CARTPOLE_BEST_MEAN_BAR
-    assert min(s["full_length_episodes"] for s in measured.values()) >= CARTPOLE_FULL_EPISODES_BAR
+    assert_bars_below_every_measured_seed("ddqn:cartpole", CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
 
 
 def test_cartpole_preset_learns(ddqn, tmp_path, learning_seed):
     summary = ddqn.main(ddqn.cli(["cartpole", "--seed", str(learning_seed), "--runs-dir", str(tmp_path)]))
     assert summary["episodes"] == 500
-    full_length = sum(ret >= 500 for ret in summary["episode_returns"])
-    assert summary["best_recent_return"] >= CARTPOLE_BEST_MEAN_BAR, summary["best_recent_return"]
-    assert full_length >= CARTPOLE_FULL_EPISODES_BAR, full_length
+    assert_cartpole_learned(summary, CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)

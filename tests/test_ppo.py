@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_cli_error, assert_marked_completed, assert_presets_are_valid,
-                     assert_seed_determines_run, assert_time_shares, hand_built_rollout, interrupt_run, measured_seeds,
-                     read_events, scalar_tags, text_tags)
+from helpers import (COUNTING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
+                     assert_marked_completed, assert_presets_are_valid, assert_seed_determines_run, assert_time_shares,
+                     hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -305,15 +305,10 @@ CARTPOLE_FULL_EPISODES_BAR = 30
 
 
 def test_cartpole_bars_lie_below_every_measured_seed():
-    measured = measured_seeds("ppo:cartpole")
-    assert len(measured) == 10
-    assert min(s["best_recent_return"] for s in measured.values()) >= CARTPOLE_BEST_MEAN_BAR
-    assert min(s["full_length_episodes"] for s in measured.values()) >= CARTPOLE_FULL_EPISODES_BAR
+    assert_bars_below_every_measured_seed("ppo:cartpole", CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
 
 
 def test_cartpole_learns(ppo, tmp_path, learning_seed):
     summary = ppo.main(ppo.cli(["cartpole", "--seed", str(learning_seed), "--total-timesteps", "100000",
                                 "--runs-dir", str(tmp_path)]))
-    full_length = sum(ret >= 500 for ret in summary["episode_returns"])
-    assert summary["best_recent_return"] >= CARTPOLE_BEST_MEAN_BAR, summary["best_recent_return"]
-    assert full_length >= CARTPOLE_FULL_EPISODES_BAR, full_length
+    assert_cartpole_learned(summary, CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from torch.utils.tensorboard import SummaryWriter
 
+import common
 import plot
 import reproduce
 from helpers import ROOT, default_sigint
@@ -138,7 +139,7 @@ def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
     assert [(job.name, code) for job, code, _ in outcome["failed"]] == [("ddqn:cartpole-buffer-500 seed 1", 1),
                                                                         ("ddqn:cartpole-buffer-500 seed 2", 1)]
     assert outcome["failed"][0][2][-1] == "RuntimeError: replay memory on fire"
-    assert reproduce.report(outcome, config) == 1
+    assert reproduce.print_outcome(outcome, config) == 1
     err = capsys.readouterr().err
     assert "FAILED ddqn:cartpole-buffer-500 seed 2 (exit code 1)" in err and "    RuntimeError: replay memory on fire" in err
 
@@ -177,13 +178,16 @@ def test_failures_are_listed_in_the_sweeps_order_not_the_order_they_ended(tmp_pa
     assert all(tail == ["(no log)"] for _, _, tail in outcome["failed"])
 
 
-def write_returns(run_dir, returns, steps):
+def write_returns(run_dir, returns, steps, episode_seconds=None):
     writer = SummaryWriter(run_dir)
     for ret, step in zip(returns, steps):
-        writer.add_scalar(plot.RETURN_TAG, ret, step)
+        writer.add_scalar(common.RETURN_TAG, ret, step)
     writer.close()
+    summary = {"global_step": int(steps[-1]), "seconds": 12.5}
+    if episode_seconds is not None:
+        summary["episode_seconds"] = list(episode_seconds)
     with open(os.path.join(run_dir, "completed.json"), "w") as f:
-        json.dump({"global_step": int(steps[-1]), "seconds": 12.5}, f)
+        json.dump(summary, f)
 
 
 def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
@@ -191,13 +195,13 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
     # seed 1: 150 episodes returning 0..149; seed 2: 120 episodes returning 10 each
     write_returns(str(sweep / "ddqn" / "cartpole" / "seed-1" / "run"), np.arange(150.0), np.arange(1, 151) * 10)
     write_returns(str(sweep / "ddqn" / "cartpole" / "seed-2" / "run"), np.full(120, 10.0), np.arange(1, 121) * 5)
-    runs = plot.load_sweep(str(tmp_path / "runs"), "hand")
+    runs = common.load_sweep(str(tmp_path / "runs"), "hand")
     first, second = runs[("ddqn", "cartpole")]
     np.testing.assert_array_equal(first.returns, np.arange(150.0))
     np.testing.assert_array_equal(second.steps, np.arange(1, 121) * 5)
-    assert plot.final_return(first) == np.mean(np.arange(50.0, 150.0))  # the last 100 episodes
-    assert plot.final_return(second) == 10.0
-    np.testing.assert_allclose(plot.trailing_mean(np.array([1.0, 3.0, 5.0, 7.0]), 2), [1.0, 2.0, 4.0, 6.0])
+    assert common.final_return(first) == np.mean(np.arange(50.0, 150.0))  # the last 100 episodes
+    assert common.final_return(second) == 10.0
+    np.testing.assert_allclose(common.trailing_mean(np.array([1.0, 3.0, 5.0, 7.0]), 2), [1.0, 2.0, 4.0, 6.0])
 
     grid, mean, std = plot.curve([first, second], "episode", smooth=1)
     assert len(grid) == 120 and grid[0] == 1  # up to the shorter seed
@@ -207,10 +211,20 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
     assert grid[0] == 10 and grid[-1] == 600  # the later start, the earlier end
     np.testing.assert_allclose(mean, (np.interp(grid, first.steps, first.returns) + 10) / 2)
 
+    # one seed of another preset at 500 from the start, episode k ending k seconds in: its first
+    # full 100-episode window closes at 100 s
+    write_returns(str(sweep / "ddqn" / "cartpole-fast" / "seed-1" / "run"), np.full(150, 500.0),
+                  np.arange(1, 151) * 500, episode_seconds=np.arange(1.0, 151.0))
+    runs = common.load_sweep(str(tmp_path / "runs"), "hand")
     rows = plot.table(runs, plot.Config(sweeps=["hand"], runs_root=str(tmp_path / "runs")))
     assert rows == [{"script": "ddqn", "preset": "cartpole", "env_id": "CartPole-v1", "seeds": 2,
                      "final_return_mean": round((99.5 + 10) / 2, 1), "final_return_std": round((99.5 - 10) / 2, 1),
-                     "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5}]
+                     "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5,
+                     "solved_at": 475.0, "seeds_solved": 0, "seconds_to_solve": ""},
+                    {"script": "ddqn", "preset": "cartpole-fast", "env_id": "CartPole-v1", "seeds": 1,
+                     "final_return_mean": 500.0, "final_return_std": 0.0, "steps": 75000, "episodes": 150,
+                     "wall_seconds": 12.5, "solved_at": 475.0, "seeds_solved": 1, "seconds_to_solve": 100.0}]
+    assert [plot.solved_text(row) for row in rows] == ["475: never (0/2 seeds)", "475: 100 s (1/1 seeds)"]
 
 
 def test_a_variation_names_the_hyperparameter_it_changes(ddqn, ppo):

@@ -19,8 +19,10 @@ def test_quick_mode_writes_the_table_the_csv_and_the_plot(tmp_path):
     assert len(rows) == len(written)
     for row in rows:
         assert row["ceiling_sps"] > 0 and row["trainer_sps"] > 0
-        assert abs(sum(row[f"{phase}_share"] for phase in throughput.PHASES) - 1) < 0.01
-        assert 0 < row["env_share"] < 1 and row["update_share"] > 0
+        # the scripts log env, act and update; other is the rest and must not come out negative
+        assert {key for key in row if key.endswith("_share")} == {f"{phase}_share" for phase in throughput.PHASES}
+        assert all(0 < row[f"{phase}_share"] < 1 for phase in ("env", "act", "update")), row
+        assert row["other_share"] >= 0, row
     table = open(output + ".md").read()
     assert "| ddqn:cartpole | CartPole-v1 | native | 2 |" in table and "full/bare" in table
     assert os.path.getsize(output + ".png") > 10_000
