@@ -1,14 +1,16 @@
-"""The ten-seed measurements behind the learning tests' bars (tests/test_ddqn.py, tests/test_ppo.py).
+"""The twenty-seed measurements behind the learning tests' bars (tests/test_ddqn.py, tests/test_ppo.py).
 
     python benchmarks/learning_bars.py          # runs what is not finished yet (resumable), then writes the table
 
 A learning test trains one seed and must pass for a correct implementation on any machine. Another
 CPU or BLAS build rounds near-equal values differently, a greedy argmax then picks the other action,
 and the seed follows another trajectory; on this machine it behaves like some other seed. So a bar
-is set below every one of seeds 1-10 here, on statistics that do not care whether a seed held its
+is set well below every one of seeds 1-20 here, on statistics that do not care whether a seed held its
 best to the end: the best 100-episode mean and the number of episodes that reach CartPole's
 500-step limit. The last-100 mean is shown beside them, for what it is: a seed that learned and then
-forgot ends high on one machine and low on another.
+forgot ends high on one machine and low on another. Ten seeds were not enough: seeds 11-20 took
+the lowest best mean from 500.0 to 465.0 and the fewest 500-step episodes from 197 to 97, so the
+bars keep a wide margin below the lowest of twenty.
 
 Each case runs as a sweep of reproduce.py (runs/<sweep>/...); the table and the per-seed values go
 to results/learning_bars.md and results/learning_bars.json, which the tests read to check that
@@ -49,7 +51,7 @@ CASES = (
 
 @dataclass
 class Config:
-    seeds: int = 10
+    seeds: int = 20
     """each case runs with seeds 1..seeds"""
     workers: int = os.cpu_count() or 1
     """runs at a time (the statistics are not timings, so runs may share the cores)"""
@@ -109,7 +111,7 @@ def table(case: Case, statistics: dict) -> str:
 def main(config: Config) -> None:
     measured = {case.preset: {"extra": case.extra, "seeds": measure(config, case)} for case in CASES}
     sections = [table(case, measured[case.preset]["seeds"]) for case in CASES]
-    header = ("# The learning tests' bars, measured on seeds 1-10\n\n"
+    header = (f"# The learning tests' bars, measured on seeds 1-{config.seeds}\n\n"
               "Written by `benchmarks/learning_bars.py`; each test's bar lies below the lowest row here.\n")
     with open(config.output + ".md", "w") as f:
         f.write(header + "\n" + "\n\n".join(sections) + "\n")

@@ -168,11 +168,11 @@ def assert_presets_are_valid(script, prefix: str) -> None:
 
 
 def assert_bars_below_every_measured_seed(case: str, best_mean_bar: float, full_episodes_bar: int) -> None:
-    """A learning test's bars lie below every one of seeds 1-10 as benchmarks/learning_bars.py
+    """A learning test's bars lie below every one of seeds 1-20 as benchmarks/learning_bars.py
     measured them for its case ('ddqn:cartpole', ...)."""
     with open(os.path.join(ROOT, "benchmarks", "results", "learning_bars.json")) as f:
         measured = json.load(f)[case]["seeds"]
-    assert len(measured) == 10
+    assert len(measured) == 20
     assert min(s["best_recent_return"] for s in measured.values()) >= best_mean_bar
     assert min(s["full_length_episodes"] for s in measured.values()) >= full_episodes_bar
 

@@ -347,12 +347,14 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
 
 
 # A seed takes another trajectory on another CPU or BLAS build (near-equal Q-values, another
-# argmax), and the report's setting forgets after it learns (its own figure dips): on seeds 1-10
-# the last-100 mean ran from 126.4 to 500.0, so it decides nothing. Every one of those seeds held a
-# best 100-episode mean of 500.0, and 197 to 302 of its 500 episodes reached the 500-step limit
-# (benchmarks/results/learning_bars.md). Random play averages about 22 and never reaches 500.
-CARTPOLE_BEST_MEAN_BAR = 400
-CARTPOLE_FULL_EPISODES_BAR = 100
+# argmax), and the report's setting forgets after it learns (its own figure dips): on seeds 1-20
+# the last-100 mean ran from 126.4 to 500.0, so it decides nothing. Those seeds' best 100-episode
+# means were 465.0 to 500.0 and 97 to 314 of their 500 episodes reached the 500-step limit
+# (benchmarks/results/learning_bars.md); seeds 11-20 widened the 10-seed range (500.0; 197-302), so
+# the bars sit at about two thirds and a quarter of the lowest. Random play averages about 22 and
+# never reaches 500.
+CARTPOLE_BEST_MEAN_BAR = 300
+CARTPOLE_FULL_EPISODES_BAR = 25
 
 
 def test_cartpole_bars_lie_below_every_measured_seed():

@@ -297,11 +297,12 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
 
 
 # The `cartpole` preset (the report's LunarLander setting on CartPole) at 100k steps, on seeds
-# 1-10: a best 100-episode mean of 432.8 to 483.6 and 66 to 140 episodes at the 500-step limit,
-# where the last-100 mean (382.2 to 475.8) depends more on where the run happens to stop
-# (benchmarks/results/learning_bars.md). Random play averages about 22 and never reaches 500.
-CARTPOLE_BEST_MEAN_BAR = 300
-CARTPOLE_FULL_EPISODES_BAR = 30
+# 1-20: a best 100-episode mean of 409.6 to 483.6 and 66 to 140 episodes at the 500-step limit,
+# where the last-100 mean (326.1 to 481.7) depends more on where the run happens to stop
+# (benchmarks/results/learning_bars.md). The bars sit at about 60% and a quarter of the lowest;
+# random play averages about 22 and never reaches 500.
+CARTPOLE_BEST_MEAN_BAR = 250
+CARTPOLE_FULL_EPISODES_BAR = 15
 
 
 def test_cartpole_bars_lie_below_every_measured_seed():
