@@ -59,8 +59,6 @@ def script_presets(name: str, directory: str = SCRIPTS_DIR) -> dict:
     return load_script(name, fresh=True, directory=directory).PRESETS
 
 
-
-
 # --- reading runs back ---------------------------------------------------------------------
 
 
@@ -73,7 +71,6 @@ class Run:
     steps: np.ndarray
     seconds: np.ndarray
     summary: dict = field(default_factory=dict)
-
 
 
 def read_events(run_dir: str):
@@ -119,7 +116,6 @@ def load_sweep(runs_root: str, sweep: str) -> dict[tuple[str, str], list[Run]]:
     return runs
 
 
-
 def load_sweeps(runs_root: str, sweeps: list[str]) -> dict[tuple[str, str], list[Run]]:
     """The finished runs of several sweeps; a preset in two comes from the first named."""
     runs: dict[tuple[str, str], list[Run]] = {}
@@ -127,7 +123,6 @@ def load_sweeps(runs_root: str, sweeps: list[str]) -> dict[tuple[str, str], list
         for key, seeds in load_sweep(runs_root, sweep).items():
             runs.setdefault(key, seeds)
     return runs
-
 
 
 # --- summaries -------------------------------------------------------------------------------
@@ -140,11 +135,9 @@ def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
     return (sums[1:] - sums[np.arange(1, len(x) + 1) - counts]) / counts
 
 
-
 def final_return(run: Run, window: int = 100) -> float:
     """The mean of the last `window` episodes' returns (nan without episodes)."""
     return float(np.mean(run.returns[-window:])) if len(run.returns) else float("nan")
-
 
 
 def mean_std(values: list[float]) -> str:

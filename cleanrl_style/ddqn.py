@@ -719,7 +719,6 @@ def check_vector_mode(args: Args) -> None:
             raise ValueError(f"EnvPool has no '{args.env_id}'; use --vector-mode sync or async")
 
 
-
 if __name__ == "__main__":
     summary = main(cli())
     print(f"run folder: {summary['run_dir']}")
