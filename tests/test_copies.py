@@ -1,0 +1,25 @@
+"""The scripts are single files, so the code they share is written in each of them on purpose.
+These copies must stay word for word the same: a fix made to one copy fails here until it is made
+to all of them. (The maths that the PPO scripts share is also checked for equal outputs in
+test_ppo_continuous.py.)"""
+
+import inspect
+
+import pytest
+
+IN_ALL_THREE = ["Preset", "make_env", "make_vector_env", "EnvPoolVectorEnv", "best_recent_mean", "PhaseTimer",
+                "close_envs", "run_summary", "mark_completed", "check_vector_mode"]
+IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "RunningMeanStd", "cut_value_weights", "discounted_returns",
+               "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "explained_variance",
+               "Episodes", "Progress", "save_model", "named"]
+
+
+@pytest.mark.parametrize("name", IN_ALL_THREE)
+def test_copies_in_all_three_scripts_are_the_same(ddqn, ppo, ppo_continuous, name):
+    assert inspect.getsource(getattr(ddqn, name)) == inspect.getsource(getattr(ppo, name))
+    assert inspect.getsource(getattr(ppo, name)) == inspect.getsource(getattr(ppo_continuous, name))
+
+
+@pytest.mark.parametrize("name", IN_BOTH_PPO)
+def test_copies_in_the_two_ppo_scripts_are_the_same(ppo, ppo_continuous, name):
+    assert inspect.getsource(getattr(ppo, name)) == inspect.getsource(getattr(ppo_continuous, name))
