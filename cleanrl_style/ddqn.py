@@ -403,7 +403,8 @@ class Episodes:
 class PhaseTimer:
     """Wall seconds spent in the loop's phases, logged as shares of the time between two logs
     (charts/time_env, charts/time_act, charts/time_update; the rest is storage, bookkeeping and
-    logging), so that a run says where its time goes. `with timer("env"): ...` times a phase."""
+    logging), so that a run says where its time goes. `with timer("env"): ...` times a phase.
+    Seconds that another process spent in parallel (`add`) overlap, so the shares may sum past 1."""
 
     def __init__(self, *phases: str):
         self.seconds = dict.fromkeys(phases, 0.0)
@@ -419,6 +420,10 @@ class PhaseTimer:
 
     def __exit__(self, *exc) -> None:
         self.seconds[self.phase] += time.perf_counter() - self.started
+
+    def add(self, phase: str, seconds: float) -> None:
+        """Seconds spent in `phase` elsewhere (in another process, which overlaps with this one's)."""
+        self.seconds[phase] += seconds
 
     def log(self, writer: SummaryWriter, global_step: int) -> None:
         now = time.perf_counter()

@@ -5,7 +5,8 @@ every `update_timesteps` steps, Monte-Carlo rewards-to-go normalised to zero mea
 A = R - V(s), then K epochs of one full-batch step on -min(r A, clip(r) A) + 0.5 MSE(V, R) -
 0.01 entropy. GAE, advantage normalisation, bootstrapping at cuts, gradient clipping,
 learning-rate annealing, a KL stop, and observation and reward normalisation are flags beyond
-the report. Acting runs the networks in numpy on views of the torch weights.
+the report. Acting runs the networks in numpy on views of the torch weights; with
+--pipeline a collector process steps the envs while the learner updates, one update behind.
 
     python cleanrl_style/ppo.py lunarlander                   # a preset of the report (the default)
     python cleanrl_style/ppo.py lunarlander-fast --seed 2
@@ -16,10 +17,15 @@ Logs go to runs/{env_id}__{exp_name}__{seed}__{unix_time}/ for TensorBoard.
 
 from __future__ import annotations
 
+import copy
+import ctypes
 import dataclasses
 import json
+import mmap
+import multiprocessing
 import os
 import random
+import signal
 import sys
 import time
 from collections import deque
@@ -65,6 +71,8 @@ class Args:
     """parallel environments (the report used 1)"""
     vector_mode: Literal["sync", "async", "native", "envpool"] = "sync"
     """SyncVectorEnv (one process), AsyncVectorEnv (a process per env), gymnasium's numpy-vectorised env (CartPole), or EnvPool"""
+    pipeline: bool = False
+    """a collector process fills the next rollout while the learner updates on the last one, acting one update behind (beyond the report)"""
     max_episode_steps: int = 300
     """time limit of one episode (the report's max_ep_len)"""
     update_timesteps: int = 900
@@ -283,24 +291,49 @@ class NumpyPolicy:
 class Rollout:
     """One rollout's storage, preallocated as [steps, envs, ...]. `real` is False on autoreset
     steps, which gymnasium spends resetting an env whose episode ended: no transition, left out
-    of the loss."""
+    of the loss. The collector also records what the learner needs from it and nothing else:
+    each step's raw rewards and wall clock (for the episode log), and after the last step the
+    values of the observations it stopped at, the observation statistics, the seconds it spent
+    in the env and in acting, and the version of the weights it acted with."""
 
     obs: np.ndarray
     actions: np.ndarray
     logprobs: np.ndarray
     values: np.ndarray
-    rewards: np.ndarray
+    rewards: np.ndarray  # scaled with --norm-reward, else the raw rewards
+    raw_rewards: np.ndarray
     terminations: np.ndarray
     truncations: np.ndarray
     real: np.ndarray
+    ended_at: np.ndarray  # [steps]: time.perf_counter() when each vector step returned
+    last_values: np.ndarray  # [envs]
+    obs_mean: np.ndarray  # [obs_dim], with --norm-obs
+    obs_var: np.ndarray
+    obs_count: np.ndarray  # [1]
+    phase_seconds: np.ndarray  # [2]: in the env, in acting
+    policy_version: np.ndarray  # [1]: the number of updates behind the weights that acted
 
     @classmethod
-    def zeros(cls, num_steps: int, num_envs: int, obs_dim: int) -> Rollout:
+    def zeros(cls, num_steps: int, num_envs: int, obs_dim: int, alloc=np.zeros) -> Rollout:
+        """Zeroed storage; `alloc` is np.zeros, or `shared_zeros` for a rollout that crosses processes."""
         shape = (num_steps, num_envs)
-        return cls(obs=np.zeros((*shape, obs_dim), dtype=np.float32), actions=np.zeros(shape, dtype=np.int64),
-                   logprobs=np.zeros(shape, dtype=np.float32), values=np.zeros(shape, dtype=np.float32),
-                   rewards=np.zeros(shape, dtype=np.float64), terminations=np.zeros(shape, dtype=bool),
-                   truncations=np.zeros(shape, dtype=bool), real=np.zeros(shape, dtype=bool))
+        return cls(obs=alloc((*shape, obs_dim), dtype=np.float32), actions=alloc(shape, dtype=np.int64),
+                   logprobs=alloc(shape, dtype=np.float32), values=alloc(shape, dtype=np.float32),
+                   rewards=alloc(shape, dtype=np.float64), raw_rewards=alloc(shape, dtype=np.float64),
+                   terminations=alloc(shape, dtype=bool), truncations=alloc(shape, dtype=bool),
+                   real=alloc(shape, dtype=bool), ended_at=alloc((num_steps,), dtype=np.float64),
+                   last_values=alloc((num_envs,), dtype=np.float32), obs_mean=alloc((obs_dim,), dtype=np.float64),
+                   obs_var=alloc((obs_dim,), dtype=np.float64), obs_count=alloc((1,), dtype=np.float64),
+                   phase_seconds=alloc((2,), dtype=np.float64), policy_version=alloc((1,), dtype=np.int64))
+
+
+def shared_zeros(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A zeroed array in anonymous shared memory: a process forked after this call sees every
+    write to it, nothing appears in /dev/shm, and the kernel frees it with the last process that
+    maps it, however the processes end."""
+    dtype = np.dtype(dtype)
+    count = int(np.prod(shape))
+    return np.frombuffer(mmap.mmap(-1, max(count * dtype.itemsize, 1)), dtype=dtype, count=count).reshape(shape)
 
 
 class RunningMeanStd:
@@ -479,6 +512,216 @@ def best_recent_mean(returns: list[float], window: int = 100) -> tuple[float, in
     return float(means[best]), best + window
 
 
+class Collector:
+    """Steps the envs with the numpy policy and fills rollouts. It owns what must see every step in
+    order: the observations the envs stopped at, which envs autoreset next, the acting random
+    stream, and the running observation and reward statistics. With --pipeline it runs in the
+    collector process, and so do the statistics: each observation is normalised with those of
+    every step before it, which only the process that steps the envs sees in time. The learner
+    trains on the observations as stored (already normalised), takes the observation statistics
+    from each rollout to save and evaluate the model, and never needs the reward statistics."""
+
+    def __init__(self, args: Args, run_dir: str, policy: NumpyPolicy, obs_dim: int):
+        self.envs = make_vector_env(args, run_dir)
+        self.vector_mode = args.vector_mode
+        self.policy = policy
+        self.obs_rms = RunningMeanStd((obs_dim,)) if args.norm_obs else None
+        self.reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
+        self.timer = PhaseTimer("env", "act")
+        self.autoreset = np.zeros(args.num_envs, dtype=bool)  # envs whose next step is gymnasium's autoreset
+        self.obs = self.observe(self.envs.reset(seed=args.seed)[0])
+
+    def observe(self, raw_obs: np.ndarray) -> np.ndarray:
+        if self.obs_rms is None:
+            return raw_obs
+        self.obs_rms.update(raw_obs)
+        return self.obs_rms.normalize(raw_obs)
+
+    def collect(self, rollout: Rollout, policy_version: int, stop: np.ndarray | None = None) -> Rollout:
+        """Fill `rollout` with len(rollout.obs) vector steps; a nonzero `stop[0]` ends it early."""
+        for step in range(len(rollout.obs)):
+            if stop is not None and stop[0]:
+                break
+            real = ~self.autoreset
+            rollout.obs[step] = self.obs
+            rollout.real[step] = real
+            with self.timer("act"):
+                actions, rollout.logprobs[step], rollout.values[step] = self.policy.act(self.obs)
+            with self.timer("env"):
+                raw_obs, rewards, terminations, truncations, _ = self.envs.step(actions)
+            rollout.ended_at[step] = time.perf_counter()
+            dones = terminations | truncations
+            rollout.actions[step] = actions
+            rollout.raw_rewards[step] = rewards
+            rollout.rewards[step] = rewards if self.reward_scaler is None else self.reward_scaler.scale(rewards, real, dones)
+            rollout.terminations[step] = terminations
+            rollout.truncations[step] = truncations
+            self.autoreset = dones
+            self.obs = self.observe(raw_obs)
+        rollout.last_values[:] = self.policy.value(self.obs)
+        if self.obs_rms is not None:
+            rollout.obs_mean[:], rollout.obs_var[:], rollout.obs_count[0] = self.obs_rms.mean, self.obs_rms.var, self.obs_rms.count
+        rollout.phase_seconds[:] = self.timer.seconds["env"], self.timer.seconds["act"]
+        self.timer.seconds = dict.fromkeys(self.timer.seconds, 0.0)
+        rollout.policy_version[0] = policy_version
+        return rollout
+
+    def close(self, interrupted: bool) -> None:
+        close_envs(self.envs, self.vector_mode, interrupted)
+
+
+class Serial:
+    """The report's order, in one process: collect a rollout with the latest weights, then update."""
+
+    def __init__(self, args: Args, run_dir: str, agent: Agent, acting_seed: np.random.SeedSequence, obs_dim: int):
+        self.collector = Collector(args, run_dir, NumpyPolicy(agent, acting_seed), obs_dim)
+        self.rollout = Rollout.zeros(args.update_timesteps // args.num_envs, args.num_envs, obs_dim)
+        self.version = 0
+
+    def next_rollout(self) -> Rollout:
+        return self.collector.collect(self.rollout, self.version)
+
+    def publish(self, agent: Agent, version: int) -> None:
+        """The weights after update `version`; the numpy policy views them, so only the version moves."""
+        self.collector.policy.sync()
+        self.version = version
+
+    def close(self, interrupted: bool) -> None:
+        self.collector.close(interrupted)
+
+
+class CollectorFailed(RuntimeError):
+    """The collector process died or raised; the message says how."""
+
+
+class Pipeline:
+    """--pipeline: a collector process fills one of two rollouts while the learner updates on the
+    other. It starts rollout k+1 as soon as it hands over rollout k, acting with the weights of
+    the update before: a lag of one update, which PPO's ratio against the stored log-probabilities
+    of the acting policy corrects, as asynchronous PPO does (Sample Factory's APPO). The rollouts
+    and one copy of the weights are numpy arrays in anonymous shared memory, mapped before the
+    fork: only a few small messages per rollout are pickled. The collector ignores Ctrl-C, which
+    the learner handles for both, and the kernel kills it when the learner dies."""
+
+    def __init__(self, args: Args, run_dir: str, agent: Agent, acting_seed: np.random.SeedSequence, obs_dim: int):
+        num_steps = args.update_timesteps // args.num_envs
+        self.rollouts = [Rollout.zeros(num_steps, args.num_envs, obs_dim, alloc=shared_zeros) for _ in range(2)]
+        self.weights = shared_zeros((sum(p.numel() for p in agent.parameters()),), np.float32)
+        self.stop = shared_zeros((1,), np.int8)
+        write_weights(agent, self.weights)
+        acting_agent = copy.deepcopy(agent).cpu()  # the collector never touches the learner's device
+        context = multiprocessing.get_context("fork")  # the shared memory and the objects pass by inheritance
+        self.connection, child_end = context.Pipe()
+        self.process = context.Process(target=run_collector, name="collector", args=(
+            child_end, os.getpid(), args, run_dir, acting_agent, acting_seed, obs_dim, self.rollouts, self.weights,
+            self.stop))
+        self.process.start()
+        child_end.close()
+
+    def next_rollout(self) -> Rollout:
+        message = self.receive()
+        if message[0] == "error":
+            raise CollectorFailed(f"the collector process failed: {message[1]}")
+        return self.rollouts[message[1]]
+
+    def publish(self, agent: Agent, version: int) -> None:
+        """Copy the weights after update `version` for the collector's next rollout. Call it once
+        the last rollout has been read: the collector then refills that rollout's memory."""
+        write_weights(agent, self.weights)
+        try:
+            self.connection.send(("weights", version))
+        except OSError:
+            raise self.died() from None
+
+    def receive(self) -> tuple:
+        # a dead collector closes its end of the pipe, but envs it forked may hold a copy open
+        while not self.connection.poll(1.0):
+            if not self.process.is_alive():
+                break
+        try:
+            return self.connection.recv()
+        except (EOFError, OSError):
+            raise self.died() from None
+
+    def died(self) -> CollectorFailed:
+        self.process.join(5)
+        return CollectorFailed(f"the collector process died (exit code {self.process.exitcode})")
+
+    def close(self, interrupted: bool) -> None:
+        self.stop[0] = 1  # ends a rollout in flight at its next step
+        try:
+            self.connection.send(("stop", interrupted))
+        except OSError:  # the collector is gone
+            pass
+        self.process.join(30)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.connection.close()
+
+
+def write_weights(agent: Agent, flat: np.ndarray) -> None:
+    """Every parameter of `agent`, in order, into the flat float32 array."""
+    offset = 0
+    for parameter in agent.parameters():
+        values = parameter.detach().cpu().numpy().ravel()
+        flat[offset:offset + values.size] = values
+        offset += values.size
+
+
+def read_weights(flat: np.ndarray, agent: Agent) -> None:
+    """The flat array back into `agent`'s parameters, in place (numpy views of them see it)."""
+    offset = 0
+    for parameter in agent.parameters():
+        values = parameter.detach().numpy()
+        values[...] = flat[offset:offset + values.size].reshape(values.shape)
+        offset += values.size
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux's PR_SET_PDEATHSIG)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
+    except (OSError, AttributeError):  # no prctl: the pipe's end still stops the collector
+        pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def run_collector(connection, parent_pid: int, args: Args, run_dir: str, agent: Agent,
+                  acting_seed: np.random.SeedSequence, obs_dim: int, rollouts: list[Rollout], weights: np.ndarray,
+                  stop: np.ndarray) -> None:
+    """The collector process: fill rollout k, wait for the weights of update k (none before the
+    first), take them, hand rollout k over, and go on with k+1 in the other rollout's memory."""
+    die_with_parent(parent_pid)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    collector, interrupted = None, False
+    try:
+        collector = Collector(args, run_dir, NumpyPolicy(agent, acting_seed), obs_dim)
+        version, handed = 0, 0
+        while not stop[0]:
+            collector.collect(rollouts[handed % 2], version, stop)
+            if handed > 0:  # the learner's update on the rollout before brings the weights that act next
+                message = connection.recv()
+                if message[0] == "stop":
+                    interrupted = message[1]
+                    break
+                version = message[1]
+                read_weights(weights, agent)
+            connection.send(("rollout", handed % 2))
+            handed += 1
+    except (EOFError, OSError):  # the learner is gone
+        pass
+    except Exception as error:  # an env that raised: the learner reports it and stops
+        try:
+            connection.send(("error", f"{type(error).__name__}: {error}"))
+        except OSError:
+            pass
+    finally:
+        if collector is not None:
+            collector.close(interrupted or bool(stop[0]))
+
+
 class Episodes:
     """Each env's running return and length, and every finished episode's return, global step and
     wall second, written to TensorBoard as it ends."""
@@ -496,18 +739,29 @@ class Episodes:
         self.running_returns += np.where(real, rewards, 0.0)
         self.running_lengths += real
 
-    def end(self, dones: np.ndarray, global_step: int) -> None:
-        """Count and log the episodes that `dones` ends."""
+    def end(self, dones: np.ndarray, global_step: int, ended_at: float) -> None:
+        """Count and log the episodes that `dones` ends at `ended_at` (a time.perf_counter() value)."""
         for i in np.flatnonzero(dones):
             ret = float(self.running_returns[i])
             self.returns.append(ret)
             self.steps.append(global_step)
-            self.seconds.append(time.perf_counter() - self.start_time)
+            self.seconds.append(ended_at - self.start_time)
             self.recent.append(ret)
             self.writer.add_scalar("charts/episodic_return", ret, global_step)
             self.writer.add_scalar("charts/episodic_length", int(self.running_lengths[i]), global_step)
         self.running_returns[dones] = 0.0
         self.running_lengths[dones] = 0
+
+    def record(self, rollout: Rollout, global_step: int) -> int:
+        """Count a rollout's steps (autoreset steps left out) and log the episodes that end in it;
+        return the global step after it."""
+        dones = rollout.terminations | rollout.truncations
+        for step in range(len(rollout.real)):
+            global_step += int(rollout.real[step].sum())
+            self.add(rollout.raw_rewards[step], rollout.real[step])
+            if dones[step].any():
+                self.end(dones[step], global_step, rollout.ended_at[step])
+        return global_step
 
     def recent_mean(self, empty: float = float("nan")) -> float:
         return float(np.mean(self.recent)) if self.recent else empty
@@ -516,7 +770,8 @@ class Episodes:
 class PhaseTimer:
     """Wall seconds spent in the loop's phases, logged as shares of the time between two logs
     (charts/time_env, charts/time_act, charts/time_update; the rest is storage, bookkeeping and
-    logging), so that a run says where its time goes. `with timer("env"): ...` times a phase."""
+    logging), so that a run says where its time goes. `with timer("env"): ...` times a phase.
+    Seconds that another process spent in parallel (`add`) overlap, so the shares may sum past 1."""
 
     def __init__(self, *phases: str):
         self.seconds = dict.fromkeys(phases, 0.0)
@@ -532,6 +787,10 @@ class PhaseTimer:
 
     def __exit__(self, *exc) -> None:
         self.seconds[self.phase] += time.perf_counter() - self.started
+
+    def add(self, phase: str, seconds: float) -> None:
+        """Seconds spent in `phase` elsewhere (in another process, which overlaps with this one's)."""
+        self.seconds[phase] += seconds
 
     def log(self, writer: SummaryWriter, global_step: int) -> None:
         now = time.perf_counter()
@@ -638,7 +897,7 @@ def mark_completed(run_dir: str, summary: dict) -> None:
 def main(args: Args) -> dict:
     """Train; return the run's summary (see `run_summary`), with the trained agent under "objects"."""
     check_args(args)
-    check_env(args.env_id)
+    observation_space, action_space = check_env(args.env_id)
     check_vector_mode(args)
     run_dir = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
     writer = SummaryWriter(run_dir)
@@ -647,7 +906,7 @@ def main(args: Args) -> dict:
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
     )
 
-    # --- set-up: seeding, the envs, the agent, the rollout storage
+    # --- set-up: seeding, the agent, and the source of rollouts (the envs, the numpy policy, the storage)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -657,105 +916,83 @@ def main(args: Args) -> dict:
     if args.cuda and device.type == "cpu":
         print("CUDA is not available; training on the CPU", file=sys.stderr)
 
-    envs = make_vector_env(args, run_dir)
-    envs.action_space.seed(args.seed)
-    obs_dim = int(np.prod(envs.single_observation_space.shape))
-    n_actions = int(envs.single_action_space.n)
-    agent = Agent(obs_dim, n_actions, args.hidden_size).to(device)
+    obs_dim = int(np.prod(observation_space.shape))
+    agent = Agent(obs_dim, int(action_space.n), args.hidden_size).to(device)
     optimizer = torch.optim.Adam([
         {"params": agent.actor.parameters(), "lr": args.actor_learning_rate},
         {"params": agent.critic.parameters(), "lr": args.critic_learning_rate},
     ])
     initial_lrs = [args.actor_learning_rate, args.critic_learning_rate]
-    obs_rms = RunningMeanStd((obs_dim,)) if args.norm_obs else None
-    reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
     acting_seed, minibatch_seed = np.random.SeedSequence(args.seed).spawn(2)
-    policy = NumpyPolicy(agent, acting_seed)
     minibatch_rng = np.random.default_rng(minibatch_seed)
-    num_steps = args.update_timesteps // args.num_envs
-    rollout = Rollout.zeros(num_steps, args.num_envs, obs_dim)
+    obs_rms = RunningMeanStd((obs_dim,)) if args.norm_obs else None  # the acting statistics, as of the last rollout
 
     global_step = updates = 0
-    autoreset = np.zeros(args.num_envs, dtype=bool)  # envs whose next step is gymnasium's autoreset
     progress = Progress(args.total_timesteps)
     timer = PhaseTimer("env", "act", "update")
-    interrupted = False
+    interrupted, failure = False, None
     num_updates = -(-args.total_timesteps // args.update_timesteps)
+    source = (Pipeline if args.pipeline else Serial)(args, run_dir, agent, acting_seed, obs_dim)
     start_time = time.perf_counter()
     episodes = Episodes(args.num_envs, writer, start_time)
-
-    raw_obs, _ = envs.reset(seed=args.seed)
-    if obs_rms is not None:
-        obs_rms.update(raw_obs)
-    obs = obs_rms.normalize(raw_obs) if obs_rms is not None else raw_obs
     try:
         while global_step < args.total_timesteps:
             if args.anneal_lr:
                 for group, lr in zip(optimizer.param_groups, initial_lrs):
                     group["lr"] = lr * max(1.0 - updates / num_updates, 0.0)
 
-            # --- rollout: num_steps vector steps with the numpy policy
-            for step in range(num_steps):
-                rollout.obs[step] = obs
-                rollout.real[step] = ~autoreset
-                with timer("act"):
-                    actions, rollout.logprobs[step], rollout.values[step] = policy.act(obs)
-                rollout.actions[step] = actions
-                with timer("env"):
-                    raw_obs, rewards, terminations, truncations, _ = envs.step(actions)
-                real = ~autoreset
-                dones = terminations | truncations
-                rollout.rewards[step] = rewards if reward_scaler is None else reward_scaler.scale(rewards, real, dones)
-                rollout.terminations[step] = terminations
-                rollout.truncations[step] = truncations
-                global_step += int(real.sum())
-                episodes.add(rewards, real)
-                if dones.any():
-                    episodes.end(dones, global_step)
-                autoreset = dones
-                if obs_rms is not None:
-                    obs_rms.update(raw_obs)
-                obs = obs_rms.normalize(raw_obs) if obs_rms is not None else raw_obs
+            # --- rollout: update_timesteps / num_envs vector steps with the numpy policy
+            rollout = source.next_rollout()
+            global_step = episodes.record(rollout, global_step)
+            timer.add("env", rollout.phase_seconds[0])
+            timer.add("act", rollout.phase_seconds[1])
+            if obs_rms is not None:
+                obs_rms.mean, obs_rms.var, obs_rms.count = rollout.obs_mean.copy(), rollout.obs_var.copy(), float(rollout.obs_count[0])
 
             # --- returns, advantages and the update: K epochs of the clipped loss
             with timer("update"):
-                returns, advantages = returns_and_advantages(rollout, policy.value(obs), args)
+                returns, advantages = returns_and_advantages(rollout, rollout.last_values, args)
                 batch = tuple(torch.from_numpy(x[rollout.real]).to(device) for x in (
                     rollout.obs, rollout.actions, rollout.logprobs, advantages.astype(np.float32),
                     returns.astype(np.float32)))
                 stats = update_agent(agent, optimizer, batch, args, minibatch_rng)
-                updates += 1
-                policy.sync()
 
             # --- logging, once per update
             sps = int(global_step / (time.perf_counter() - start_time))
             writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("charts/policy_lag", updates - int(rollout.policy_version[0]), global_step)
             for name, value in stats.items():
                 writer.add_scalar(f"losses/{name}", value, global_step)
             writer.add_scalar("losses/explained_variance",
                               explained_variance(rollout.values[rollout.real], returns[rollout.real]), global_step)
             timer.log(writer, global_step)
             progress.update(global_step, episodes.recent_mean(empty=0.0), sps)
+            updates += 1
+            source.publish(agent, updates)  # the rollout is read: the collector may refill it
     except KeyboardInterrupt:
         interrupted = True
         print(f"\ninterrupted at step {global_step}; closing the run", file=sys.stderr)
+    except CollectorFailed as error:
+        failure = str(error)
+        print(f"\n{failure}; stopping the run at step {global_step}", file=sys.stderr)
     finally:
         # --- teardown: whatever stopped the loop, the log and the model are kept
         sps = int(global_step / max(time.perf_counter() - start_time, 1e-9))
         writer.add_scalar("charts/SPS", sps, global_step)
         progress.close()
-        close_envs(envs, args.vector_mode, interrupted)
+        source.close(interrupted or failure is not None)
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model") if args.save_model else None
         if model_path:
             save_model(model_path, agent, obs_rms)
         writer.flush()
 
-    eval_returns = evaluate(agent, obs_rms, args, device, writer) if args.eval_episodes and not interrupted else None
+    stopped = interrupted or failure is not None
+    eval_returns = evaluate(agent, obs_rms, args, device, writer) if args.eval_episodes and not stopped else None
     writer.close()
     summary = run_summary(run_dir, episodes, global_step, sps, start_time, updates=updates, interrupted=interrupted,
-                          model_path=model_path, eval_returns=eval_returns)
-    if not interrupted:
+                          failure=failure, model_path=model_path, eval_returns=eval_returns)
+    if not stopped:
         mark_completed(run_dir, summary)
     return {**summary, "objects": {"agent": agent}}
 
@@ -821,18 +1058,20 @@ def check_args(args: Args) -> None:
         raise ValueError("--eval-episodes cannot be negative")
 
 
-def check_env(env_id: str) -> None:
-    """Raise ValueError unless env_id names a registered environment with discrete actions."""
+def check_env(env_id: str) -> tuple[gym.Space, gym.Space]:
+    """Raise ValueError unless env_id names a registered environment with discrete actions;
+    return its observation and action spaces."""
     if env_id not in gym.registry:
         raise ValueError(f"unknown environment id '{env_id}' (not in gymnasium's registry)")
     try:
         env = gym.make(env_id)
     except gym.error.Error as error:  # a registered env whose dependency is missing
         raise ValueError(f"cannot make '{env_id}': {error}") from None
-    action_space = env.action_space
+    observation_space, action_space = env.observation_space, env.action_space
     env.close()
     if not isinstance(action_space, gym.spaces.Discrete):
         raise ValueError(f"ppo.py needs a discrete action space; '{env_id}' has {action_space} (see ppo_continuous.py)")
+    return observation_space, action_space
 
 
 def check_vector_mode(args: Args) -> None:
@@ -859,4 +1098,4 @@ if __name__ == "__main__":
           f"{summary['best_recent_return']:.1f}, reached at episode {summary['best_recent_return_episode']} "
           f"(step {summary['best_recent_return_step']})")
     print(f"view it with: tensorboard --logdir {os.path.dirname(summary['run_dir'])}")
-    sys.exit(130 if summary["interrupted"] else 0)
+    sys.exit(130 if summary["interrupted"] else 1 if summary["failure"] else 0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import os
@@ -9,6 +10,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -91,13 +93,17 @@ def text_tags(run_dir: str) -> set[str]:
 TIME_SHARES = ("charts/time_env", "charts/time_act", "charts/time_update")
 
 
-def assert_time_shares(run_dir: str) -> None:
+def assert_time_shares(run_dir: str, overlapping: bool = False) -> None:
     """The logged phase shares are fractions of the wall time, each measured (env, acting and the
-    update all take time), and together never more than the whole."""
+    update all take time), and together never more than the whole. With `overlapping` (a
+    collector process steps the envs while the learner updates) only the learner's own share,
+    the update, is bounded by the whole: the collector's seconds of a rollout count in the log
+    that receives it, and may have begun before the log before."""
     events = read_events(run_dir)
     shares = np.array([[event.value for event in events.Scalars(tag)] for tag in TIME_SHARES])
     assert shares.shape[1] >= 1
-    assert (shares > 0).all() and (shares.sum(axis=0) <= 1.0 + 1e-6).all(), shares
+    totals = shares[TIME_SHARES.index("charts/time_update")] if overlapping else shares.sum(axis=0)
+    assert (shares > 0).all() and (totals <= 1.0 + 1e-6).all(), shares
 
 
 def run_from_shell(name: str, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -123,10 +129,46 @@ def default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def interrupt_run(name: str, argv: list[str], runs_dir):
-    """Start a script, send SIGINT once it prints its first progress line (from inside the training
-    loop, after an episode or an update was logged), and return (exit status, stdout, stderr, run folder).
-    Waiting for the line rather than a fixed time keeps the test right on a slow or loaded machine."""
+def processes() -> dict[int, tuple[int, str]]:
+    """Every live process on the machine: pid -> (parent pid, state), from /proc (zombies left out)."""
+    table = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:  # it ended while we looked
+                continue
+            if fields[0] != "Z":
+                table[int(entry)] = (int(fields[1]), fields[0])
+    return table
+
+
+def descendants(pid: int) -> set[int]:
+    """The live processes below `pid`: its children, theirs, and so on."""
+    table, found, frontier = processes(), set(), {pid}
+    while frontier:
+        frontier = {child for child, (parent, _) in table.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def assert_gone(pids: set[int], within: float = 5.0) -> None:
+    """Every process in `pids` has ended within `within` seconds: no orphan is left running."""
+    deadline = time.monotonic() + within
+    while (alive := pids & set(processes())) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not alive, f"processes left running: {sorted(alive)}"
+
+
+def shared_memory_entries() -> set[str]:
+    return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+
+
+def start_run(name: str, argv: list[str], runs_dir) -> tuple[subprocess.Popen, list[str]]:
+    """Start a script and return it, with the lines it printed, once it prints its first progress
+    line (from inside the training loop, after an episode or an update was logged). Waiting for
+    the line rather than a fixed time keeps a test right on a slow or loaded machine."""
     process = subprocess.Popen(
         [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint,
@@ -139,12 +181,27 @@ def interrupt_run(name: str, argv: list[str], runs_dir):
             seen.append(line)
             if " mean return " in line:
                 break
-        process.send_signal(signal.SIGINT)
-        out, err = process.communicate(timeout=60)
     finally:
         watchdog.cancel()
+    return process, seen
+
+
+def finish_run(process: subprocess.Popen, seen: list[str], runs_dir):
+    """Wait for a run from `start_run`; return (exit status, stdout, stderr, run folder)."""
+    out, err = process.communicate(timeout=60)
     (run_name,) = os.listdir(runs_dir)
     return process.returncode, "".join(seen) + out, err, os.path.join(runs_dir, str(run_name))
+
+
+def interrupt_run(name: str, argv: list[str], runs_dir):
+    """Start a script, send SIGINT (Ctrl-C) once it prints its first progress line, and return
+    (exit status, stdout, stderr, run folder). Every process it started must be gone by then."""
+    process, seen = start_run(name, argv, runs_dir)
+    children = descendants(process.pid)
+    process.send_signal(signal.SIGINT)
+    result = finish_run(process, seen, runs_dir)
+    assert_gone(children)
+    return result
 
 
 def assert_marked_completed(summary: dict) -> None:
@@ -191,3 +248,32 @@ def assert_seed_determines_run(script, make_args, model_key: str) -> None:
     for a, b in zip(first["objects"][model_key].parameters(), second["objects"][model_key].parameters()):
         assert torch.equal(a, b)
     assert first["episode_returns"] != other["episode_returns"]
+
+
+ROLLOUT_CLOCKS = ("ended_at", "phase_seconds")  # wall-clock fields, which differ between any two runs
+
+
+def assert_pipeline_hands_over_serial_rollouts(script, args, agent, obs_dim: int, *action_dims) -> None:
+    """With the weights held fixed, --pipeline's collector process hands over the rollouts that
+    the serial collection fills, field by field, with equal returns and advantages; only the
+    weights' version differs: one update behind after the first rollout."""
+    seed = np.random.SeedSequence(args.seed)
+    serial = script.Serial(args, args.runs_dir, agent, seed, obs_dim, *action_dims)
+    pipeline = script.Pipeline(args, args.runs_dir, agent, seed, obs_dim, *action_dims)
+    try:
+        for version in range(3):
+            expected, handed = serial.next_rollout(), pipeline.next_rollout()
+            for field in dataclasses.fields(expected):
+                if field.name not in ROLLOUT_CLOCKS + ("policy_version",):
+                    np.testing.assert_array_equal(getattr(handed, field.name), getattr(expected, field.name),
+                                                  err_msg=field.name)
+            assert expected.real.any() and not expected.real.all()  # episodes ended inside the rollouts
+            assert (int(expected.policy_version[0]), int(handed.policy_version[0])) == (version, max(version - 1, 0))
+            for a, b in zip(script.returns_and_advantages(expected, expected.last_values, args),
+                            script.returns_and_advantages(handed, handed.last_values, args)):
+                np.testing.assert_array_equal(a, b)
+            serial.publish(agent, version + 1)
+            pipeline.publish(agent, version + 1)
+    finally:
+        serial.close(False)
+        pipeline.close(False)

@@ -11,7 +11,8 @@ IN_ALL_THREE = ["Preset", "make_env", "make_vector_env", "EnvPoolVectorEnv", "be
                 "close_envs", "run_summary", "mark_completed", "check_vector_mode"]
 IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "RunningMeanStd", "cut_value_weights", "discounted_returns",
                "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "explained_variance",
-               "Episodes", "Progress", "save_model", "named"]
+               "Episodes", "Progress", "save_model", "named", "shared_zeros", "CollectorFailed", "write_weights",
+               "read_weights", "die_with_parent", "run_collector"]
 
 
 @pytest.mark.parametrize("name", IN_ALL_THREE)

@@ -3,14 +3,18 @@ rollout on a hand-countable environment, the CLI, the TensorBoard file and one l
 
 import dataclasses
 import os
+import signal
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
 from helpers import (COUNTING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
-                     assert_marked_completed, assert_presets_are_valid, assert_seed_determines_run, assert_time_shares,
-                     hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
+                     assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
+                     assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
+                     finish_run, hand_built_rollout, interrupt_run, read_events, scalar_tags, shared_memory_entries,
+                     start_run, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -291,6 +295,105 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     assert {"charts/episodic_return", "losses/policy_loss"} <= scalar_tags(run_dir)
     assert os.path.exists(os.path.join(run_dir, "ppo-cartpole.cleanrl_model"))
     assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
+
+
+# --- --pipeline: a collector process beside the learner -------------------------------------------
+
+
+def test_pipeline_hands_over_the_serial_rollouts(ppo, tmp_path):
+    args = dataclasses.replace(ppo.PRESETS["lunarlander-fast"].args, env_id="CartPole-v1", num_envs=2,
+                               update_timesteps=256, norm_obs=True, runs_dir=str(tmp_path))
+    assert_pipeline_hands_over_serial_rollouts(ppo, args, ppo.Agent(4, 2, 64), 4)
+
+
+def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo, tmp_path):
+    before = shared_memory_entries()
+    summary = ppo.main(short_args(ppo, tmp_path, "--num-envs", "2", "--pipeline", "--update-timesteps", "300",
+                                  "--norm-obs", "--save-model"))
+    assert summary["updates"] == 6 and summary["global_step"] >= 1700 and summary["failure"] is None
+    assert TAGS | {"charts/policy_lag"} <= scalar_tags(summary["run_dir"])
+    events = read_events(summary["run_dir"])
+    assert [event.value for event in events.Scalars("charts/policy_lag")] == [0, 1, 1, 1, 1, 1]
+    returns = [event.value for event in events.Scalars("charts/episodic_return")]
+    assert returns == pytest.approx(summary["episode_returns"])
+    assert_time_shares(summary["run_dir"], overlapping=True)
+    assert torch.load(summary["model_path"], weights_only=True)["obs_rms"]["count"] > 1700
+    assert_marked_completed(summary)
+    assert_gone(descendants(os.getpid()))
+    assert shared_memory_entries() <= before
+
+
+def test_serial_run_logs_no_lag(ppo, tmp_path):
+    summary = ppo.main(short_args(ppo, tmp_path))
+    assert {event.value for event in read_events(summary["run_dir"]).Scalars("charts/policy_lag")} == {0}
+
+
+class FailingEnv(gym.Env):
+    """CartPole that raises at its 50th step, as a broken env would."""
+
+    def __init__(self):
+        self.env = gym.make("CartPole-v1")
+        self.observation_space, self.action_space = self.env.observation_space, self.env.action_space
+        self.steps = 0
+
+    def reset(self, *, seed=None, options=None):
+        return self.env.reset(seed=seed)
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps == 50:
+            raise RuntimeError("the simulator broke")
+        return self.env.step(action)
+
+
+def test_an_env_that_raises_in_the_collector_stops_the_run(ppo, tmp_path, capsys):
+    if "FailingEnv-v0" not in gym.registry:
+        gym.register("FailingEnv-v0", entry_point=FailingEnv)
+    args = dataclasses.replace(short_args(ppo, tmp_path, "--pipeline", "--update-timesteps", "20"),
+                               env_id="FailingEnv-v0")
+    summary = ppo.main(args)
+    assert summary["failure"] == "the collector process failed: RuntimeError: the simulator broke"
+    assert summary["updates"] == 2  # the rollouts it handed over before, 20 steps each
+    assert "the collector process failed: RuntimeError: the simulator broke; stopping the run" in capsys.readouterr().err
+    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
+    assert_gone(descendants(os.getpid()))
+
+
+@pytest.mark.parametrize("vector_mode", ["sync", "async"])
+def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path, vector_mode):
+    before = shared_memory_entries()
+    returncode, out, err, run_dir = interrupt_run(
+        "ppo", ["cartpole", "--pipeline", "--num-envs", "2", "--vector-mode", vector_mode, "--save-model"], tmp_path)
+    assert returncode == 130 and "Traceback" not in err, err
+    assert {"charts/episodic_return", "losses/policy_loss", "charts/policy_lag"} <= scalar_tags(run_dir)
+    assert os.path.exists(os.path.join(run_dir, "ppo-cartpole.cleanrl_model"))
+    assert shared_memory_entries() <= before
+
+
+def test_a_killed_collector_stops_the_learner_with_one_line(tmp_path):
+    before = shared_memory_entries()
+    process, seen = start_run("ppo", ["cartpole", "--pipeline", "--save-model"], tmp_path)
+    (collector,) = descendants(process.pid)
+    os.kill(collector, signal.SIGKILL)
+    returncode, out, err, run_dir = finish_run(process, seen, tmp_path)
+    assert returncode == 1 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("the collector process died (exit code -9); stopping the run")
+    assert os.path.exists(os.path.join(run_dir, "ppo-cartpole.cleanrl_model"))
+    assert "charts/episodic_return" in scalar_tags(run_dir)
+    assert not os.path.exists(os.path.join(run_dir, "completed.json"))
+    assert_gone({collector})
+    assert shared_memory_entries() <= before
+
+
+@pytest.mark.parametrize("vector_mode", ["sync", "async"])
+def test_a_killed_learner_takes_its_collector_with_it(tmp_path, vector_mode):
+    process, _ = start_run("ppo", ["cartpole", "--pipeline", "--num-envs", "2", "--vector-mode", vector_mode],
+                           tmp_path)
+    workers = descendants(process.pid)  # the collector, and with async its env processes
+    assert len(workers) == (1 if vector_mode == "sync" else 3)
+    process.kill()
+    process.wait()
+    assert_gone(workers, within=2.0)
 
 
 # --- learning -----------------------------------------------------------------------------------

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (assert_cli_error, assert_marked_completed, assert_presets_are_valid, assert_seed_determines_run,
-                     assert_time_shares, hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
+from helpers import (assert_cli_error, assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
+                     assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
+                     hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -199,6 +200,25 @@ def test_learned_std_and_the_other_flags_run(ppo_continuous, tmp_path):
 
 def test_same_seed_same_returns(ppo_continuous, tmp_path):
     assert_seed_determines_run(ppo_continuous, lambda seed: pendulum_args(ppo_continuous, tmp_path, "--seed", seed), "agent")
+
+
+def test_pipeline_hands_over_the_serial_rollouts(ppo_continuous, tmp_path):
+    # the std steps down every 100 steps, inside each rollout, and episodes end inside them: both modes alike
+    args = dataclasses.replace(pendulum_args(ppo_continuous, tmp_path, "--num-envs", "2", "--norm-obs", "--norm-reward",
+                                             "--action-std-decay-freq", "100"), max_episode_steps=30)
+    agent = ppo_continuous.Agent(3, 1, 64, learn_std=False, action_std_init=0.6)
+    assert_pipeline_hands_over_serial_rollouts(ppo_continuous, args, agent, 3, 1)
+
+
+def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo_continuous, tmp_path):
+    summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--num-envs", "2", "--pipeline",
+                                                "--learn-std"))
+    assert summary["updates"] == 2 and summary["episodes"] == 2 and summary["failure"] is None
+    assert TAGS | {"charts/policy_lag"} <= scalar_tags(summary["run_dir"])
+    assert [event.value for event in read_events(summary["run_dir"]).Scalars("charts/policy_lag")] == [0, 1]
+    assert_time_shares(summary["run_dir"], overlapping=True)
+    assert_marked_completed(summary)
+    assert_gone(descendants(os.getpid()))
 
 
 def test_ctrl_c_keeps_the_log(tmp_path):
