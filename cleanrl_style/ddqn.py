@@ -552,7 +552,9 @@ def main(args: Args) -> dict:
     q_network = QNetwork(obs_dim, n_actions, args.hidden_size).to(device)
     target_network = QNetwork(obs_dim, n_actions, args.hidden_size).to(device)
     target_network.load_state_dict(q_network.state_dict())
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
+    # one fused kernel for all parameters: 0.77-0.93 of the per-parameter loop's update time here
+    # (benchmarks/results/update_cost.md)
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
     acting_q_network = NumpyQNetwork(q_network)
     rb = ReplayBuffer(args.buffer_size, obs_dim, args.seed)
     explore_rng = np.random.default_rng(args.seed + 1)

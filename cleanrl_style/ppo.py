@@ -918,10 +918,12 @@ def main(args: Args) -> dict:
 
     obs_dim = int(np.prod(observation_space.shape))
     agent = Agent(obs_dim, int(action_space.n), args.hidden_size).to(device)
+    # one fused kernel for all parameters: 0.77-0.93 of the per-parameter loop's update time here
+    # (benchmarks/results/update_cost.md)
     optimizer = torch.optim.Adam([
         {"params": agent.actor.parameters(), "lr": args.actor_learning_rate},
         {"params": agent.critic.parameters(), "lr": args.critic_learning_rate},
-    ])
+    ], fused=True)
     initial_lrs = [args.actor_learning_rate, args.critic_learning_rate]
     acting_seed, minibatch_seed = np.random.SeedSequence(args.seed).spawn(2)
     minibatch_rng = np.random.default_rng(minibatch_seed)

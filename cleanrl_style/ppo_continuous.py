@@ -963,10 +963,12 @@ def main(args: Args) -> dict:
     action_dim = int(np.prod(action_space.shape))
     agent = Agent(obs_dim, action_dim, args.hidden_size, args.learn_std, args.action_std_init).to(device)
     actor_params = list(agent.actor.parameters()) + ([agent.log_std] if args.learn_std else [])
+    # one fused kernel for all parameters: 0.77-0.93 of the per-parameter loop's update time here
+    # (benchmarks/results/update_cost.md)
     optimizer = torch.optim.Adam([
         {"params": actor_params, "lr": args.actor_learning_rate},
         {"params": agent.critic.parameters(), "lr": args.critic_learning_rate},
-    ])
+    ], fused=True)
     initial_lrs = [args.actor_learning_rate, args.critic_learning_rate]
     acting_seed, minibatch_seed = np.random.SeedSequence(args.seed).spawn(2)
     minibatch_rng = np.random.default_rng(minibatch_seed)
