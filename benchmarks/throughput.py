@@ -11,7 +11,12 @@ one process and one after the other:
      TensorBoard logs over whole rollout + update cycles after a warm-up (PPO; vector steps x
      envs, as for the ceiling) or over env steps after learning starts (DDQN);
   3. where the trainer's wall time goes, as the script logs it: env step, action selection,
-     update (returns and advantages included), and the rest (storage, bookkeeping, logging).
+     update (returns and advantages included), and the rest (storage, bookkeeping, logging);
+     with --pipeline (PPO) the collector's env and acting seconds overlap the learner's update,
+     so there is no "rest" and the shares may sum past 1;
+  4. the cores it keeps busy: the CPU seconds of the trainer's whole process tree (its collector
+     and env processes included) over the wall seconds of its `main`.
+PPO cases run serial and, where `--pipelines` asks, pipelined (`--pipeline`).
 For ddqn it also times the script's full gradient step against a bare forward + backward +
 Adam step of the same network on the same batch size.
 
@@ -24,6 +29,7 @@ import csv
 import dataclasses
 import math
 import os
+import resource
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -57,6 +63,8 @@ class Config:
     """at least this many env steps in each timed window"""
     ceiling_steps: int = 30_000
     """env steps of the random-action ceiling"""
+    pipelines: list[bool] = field(default_factory=lambda: [False, True])
+    """PPO cases: serial (False) and pipelined (True) runs"""
     floor_iterations: int = 2000
     """ddqn: gradient steps timed for the update floor"""
     quick: bool = False
@@ -67,10 +75,14 @@ class Config:
     """torch threads in this process (the scripts' default)"""
 
 
-def case_args(script, preset: str, mode: str, num_envs: int, runs_dir: str, quick: bool):
-    """The preset's Args with this vector mode and size, or None where they cannot run."""
+def case_args(script, preset: str, mode: str, num_envs: int, runs_dir: str, quick: bool, pipeline: bool = False):
+    """The preset's Args with this vector mode, size and pipelining, or None where they cannot run."""
+    if pipeline and not hasattr(script.Args, "pipeline"):
+        return None
     args = dataclasses.replace(script.PRESETS[preset].args, vector_mode=mode, num_envs=num_envs, runs_dir=runs_dir,
                                torch_threads=1, capture_video=False, save_model=False, eval_episodes=0)
+    if pipeline:
+        args = dataclasses.replace(args, pipeline=True)
     if quick and hasattr(args, "update_timesteps"):
         args = dataclasses.replace(args, update_timesteps=64 * num_envs, num_minibatches=min(args.num_minibatches, 4),
                                    update_epochs=min(args.update_epochs, 2))
@@ -101,21 +113,32 @@ def measure_ceiling(script, args, steps: int) -> float:
     return vector_steps * args.num_envs / seconds
 
 
-def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, float]]:
-    """The trainer's env steps per second over a window after a warm-up, and the shares of its wall
+def cpu_seconds() -> float:
+    """User and system CPU seconds of this process and of every descendant it has waited for."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, float], float]:
+    """The trainer's env steps per second over a window after a warm-up, the shares of its wall
     time that the script itself logs (charts/time_env, time_act, time_update; `other` is the rest:
-    storage, bookkeeping, logging, the loop). The window runs from one of the script's time logs to
+    storage, bookkeeping, logging, the loop; None with --pipeline, whose shares overlap), and the
+    cores its process tree kept busy over its whole `main`. The window runs from one of the script's time logs to
     its last: PPO logs after every update, so the window is whole rollout + update cycles counted as
     vector steps x envs, as for the ceiling; DDQN logs every 1000 env steps, counted as it counts
     them (autoreset steps, which store nothing, left out)."""
     script = load_script(name)
+    # a folder of its own: run folders are named to the second, and two short runs can share one
+    args = dataclasses.replace(args, runs_dir=tempfile.mkdtemp(dir=args.runs_dir))
     if hasattr(args, "update_timesteps"):  # PPO: one warm-up cycle, then whole rollout + update cycles
         cycles = max(1, math.ceil(min_steps / args.update_timesteps))
         args = dataclasses.replace(args, total_timesteps=args.update_timesteps * (1 + cycles))
     else:  # DDQN: the window opens at the first log 1000 steps after learning starts
         start = args.learning_starts + 1000
         args = dataclasses.replace(args, total_timesteps=start + max(min_steps, 2000), total_episodes=10**9)
+    cpu_before, wall_before = cpu_seconds(), time.perf_counter()
     summary = script.main(args)
+    cores_busy = (cpu_seconds() - cpu_before) / (time.perf_counter() - wall_before)
     events = read_events(summary["run_dir"])
     logs = {phase: events.Scalars(f"charts/time_{phase}") for phase in PHASES[:-1]}
     wall = np.array([event.wall_time for event in logs["env"]])
@@ -124,12 +147,12 @@ def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, f
     durations = np.diff(wall[first:])  # each log's share is of the time since the one before
     shares = {phase: float(np.dot([e.value for e in logs[phase][first + 1:]], durations) / durations.sum())
               for phase in PHASES[:-1]}
-    shares["other"] = 1.0 - sum(shares.values())
+    shares["other"] = None if getattr(args, "pipeline", False) else 1.0 - sum(shares.values())
     if hasattr(args, "update_timesteps"):
         window_steps = (len(steps) - 1 - first) * args.update_timesteps
     else:
         window_steps = steps[-1] - steps[first]
-    return window_steps / durations.sum(), shares
+    return window_steps / durations.sum(), shares, cores_busy
 
 def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
     """Milliseconds per gradient step: the script's (replay sampling, targets, loss, step) and a
@@ -184,12 +207,17 @@ def plot(rows: list[dict], path: str) -> None:
     colors = {"sync": "tab:blue", "async": "tab:orange", "native": "tab:green", "envpool": "tab:red"}
     for ax, case in zip(axes.flat, cases):
         for mode, color in colors.items():
-            points = [row for row in rows if row["case"] == case and row["vector_mode"] == mode]
+            for pipeline, style, label in ((False, "o-", "trainer"), (True, "s:", "pipelined")):
+                points = [row for row in rows if row["case"] == case and row["vector_mode"] == mode
+                          and row["pipeline"] == pipeline]
+                if points:
+                    ax.plot([row["num_envs"] for row in points], [row["trainer_sps"] for row in points], style,
+                            color=color, label=f"{mode} {label}")
+            points = [row for row in rows if row["case"] == case and row["vector_mode"] == mode and not row["pipeline"]]
             if not points:
                 continue
-            envs = [row["num_envs"] for row in points]
-            ax.plot(envs, [row["trainer_sps"] for row in points], "o-", color=color, label=f"{mode} trainer")
-            ax.plot(envs, [row["ceiling_sps"] for row in points], "--", color=color, alpha=0.7, label=f"{mode} ceiling")
+            ax.plot([row["num_envs"] for row in points], [row["ceiling_sps"] for row in points], "--", color=color,
+                    alpha=0.7, label=f"{mode} ceiling")
         ax.set_xscale("log", base=2)
         ax.set_yscale("log")
         env_id = next(row["env_id"] for row in rows if row["case"] == case)
@@ -227,16 +255,21 @@ def main(config: Config) -> list[dict]:
         script = load_script(name)
         for mode in config.vector_modes:
             for n in num_envs:
-                args = case_args(script, preset, mode, n, runs_dir, config.quick)
-                if args is None:
+                runs = [(pipeline, case_args(script, preset, mode, n, runs_dir, config.quick, pipeline))
+                        for pipeline in config.pipelines]
+                runs = [(pipeline, args) for pipeline, args in runs if args is not None]
+                if not runs:
                     continue
-                ceiling = measure_ceiling(script, args, ceiling_steps)
-                sps, shares = measure_trainer(name, args, min_steps)
-                row = {"case": case, "env_id": args.env_id, "vector_mode": mode, "num_envs": n,
-                       "ceiling_sps": round(ceiling), "trainer_sps": round(sps), "ratio": round(sps / ceiling, 3),
-                       **{f"{phase}_share": round(share, 3) for phase, share in shares.items()}}
-                rows.append(row)
-                print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+                ceiling = measure_ceiling(script, runs[0][1], ceiling_steps)
+                for pipeline, args in runs:  # side by side with the one ceiling
+                    sps, shares, cores_busy = measure_trainer(name, args, min_steps)
+                    row = {"case": case, "env_id": args.env_id, "vector_mode": mode, "num_envs": n,
+                           "pipeline": pipeline, "ceiling_sps": round(ceiling), "trainer_sps": round(sps),
+                           "ratio": round(sps / ceiling, 3), "cores_busy": round(cores_busy, 2),
+                           **{f"{phase}_share": None if share is None else round(share, 3)
+                              for phase, share in shares.items()}}
+                    rows.append(row)
+                    print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
         if name == "ddqn":
             full, bare = measure_ddqn_floor(script.PRESETS[preset].args, floor_iterations)
             floors.append({"case": case, "batch_size": script.PRESETS[preset].args.batch_size,
@@ -255,15 +288,20 @@ def write(rows: list[dict], floors: list[dict], output: str) -> None:
         writer.writerows(rows)
     lines = [
         f"Measured on {os.cpu_count()} CPU cores, torch {torch.__version__}, one torch thread. "
-        "Steps are vector steps x envs for both columns; shares are of the trainer's wall time.",
+        "Steps are vector steps x envs for both columns; shares are of the trainer's wall time "
+        "(pipelined: the collector's env and act seconds overlap the learner's update); cores busy are the "
+        "CPU seconds of the trainer's process tree over its wall seconds.",
         "",
-        "| case | env | mode | envs | ceiling SPS | trainer SPS | trainer/ceiling | env | act | update | other |",
-        "|-|-|-|-|-|-|-|-|-|-|-|",
+        "| case | env | mode | envs | pipeline | ceiling SPS | trainer SPS | trainer/ceiling | cores busy "
+        "| env | act | update | other |",
+        "|-|-|-|-|-|-|-|-|-|-|-|-|-|",
     ]
     for row in rows:
-        shares = " | ".join(f"{100 * row[f'{phase}_share']:.0f}%" for phase in PHASES)
+        shares = " | ".join("-" if row[f"{phase}_share"] is None else f"{100 * row[f'{phase}_share']:.0f}%"
+                            for phase in PHASES)
         lines.append(f"| {row['case']} | {row['env_id']} | {row['vector_mode']} | {row['num_envs']} | "
-                     f"{row['ceiling_sps']} | {row['trainer_sps']} | {row['ratio']:.2f} | {shares} |")
+                     f"{'yes' if row['pipeline'] else 'no'} | {row['ceiling_sps']} | {row['trainer_sps']} | "
+                     f"{row['ratio']:.2f} | {row['cores_busy']:.2f} | {shares} |")
     if floors:
         lines += ["", "| ddqn case | batch | full update ms | bare update ms | full/bare |", "|-|-|-|-|-|"]
         lines += [f"| {f['case']} | {f['batch_size']} | {f['full_update_ms']:.3f} | {f['bare_update_ms']:.3f} | "

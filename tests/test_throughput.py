@@ -12,17 +12,24 @@ def test_quick_mode_writes_the_table_the_csv_and_the_plot(tmp_path):
     rows = throughput.main(throughput.Config(quick=True, vector_modes=["sync", "native"], output=output))
     with open(output + ".csv") as f:
         written = list(csv.DictReader(f))
-    # native exists for CartPole only, so BipedalWalker has sync rows alone
-    expected = {(case, mode, n) for case in throughput.QUICK_CASES for mode in ("sync", "native") for n in (1, 2)
-                if mode == "sync" or "cartpole" in case}
-    assert {(row["case"], row["vector_mode"], int(row["num_envs"])) for row in written} == expected
+    # native exists for CartPole only, so BipedalWalker has sync rows alone; DDQN has no pipeline
+    expected = {(case, mode, n, pipeline) for case in throughput.QUICK_CASES for mode in ("sync", "native")
+                for n in (1, 2) for pipeline in (False, True)
+                if (mode == "sync" or "cartpole" in case) and not (pipeline and case.startswith("ddqn"))}
+    assert {(row["case"], row["vector_mode"], int(row["num_envs"]), row["pipeline"] == "True")
+            for row in written} == expected
     assert len(rows) == len(written)
     for row in rows:
-        assert row["ceiling_sps"] > 0 and row["trainer_sps"] > 0
-        # the scripts log env, act and update; other is the rest and must not come out negative
+        assert row["ceiling_sps"] > 0 and row["trainer_sps"] > 0 and row["cores_busy"] > 0
         assert {key for key in row if key.endswith("_share")} == {f"{phase}_share" for phase in throughput.PHASES}
-        assert all(0 < row[f"{phase}_share"] < 1 for phase in ("env", "act", "update")), row
-        assert row["other_share"] >= 0, row
+        # each phase the scripts log was measured; the learner's own update is a part of its time
+        assert all(row[f"{phase}_share"] > 0 for phase in ("env", "act", "update")), row
+        assert row["update_share"] < 1, row
+        if row["pipeline"]:  # the collector's phases overlap the update: no rest to speak of
+            assert row["other_share"] is None
+        else:  # the rest of one process's time, which must not come out negative
+            assert row["env_share"] + row["act_share"] < 1 and row["other_share"] >= 0, row
     table = open(output + ".md").read()
-    assert "| ddqn:cartpole | CartPole-v1 | native | 2 |" in table and "full/bare" in table
+    assert "| ddqn:cartpole | CartPole-v1 | native | 2 | no |" in table and "full/bare" in table
+    assert "| ppo:cartpole | CartPole-v1 | sync | 2 | yes |" in table
     assert os.path.getsize(output + ".png") > 10_000
