@@ -5,6 +5,8 @@ MSE to Q(s, a) on replay batches, a gradient step every f environment steps, the
 synced every C steps, and an epsilon that decays exponentially at the end of every episode.
 `--no-double-q` takes the max over the target network, as the report's pseudocode writes it.
 Acting runs the Q-network in numpy on views of its weights; the gradient steps run in torch.
+With --pipeline an actor process steps the envs into a shared replay memory while the learner
+takes the gradient steps, each side waiting when it runs ahead, so the replay ratio holds.
 
     python cleanrl_style/ddqn.py cartpole                     # a preset of the report (the default)
     python cleanrl_style/ddqn.py lunarlander --seed 3 --num-envs 4
@@ -15,10 +17,15 @@ Logs go to runs/{env_id}__{exp_name}__{seed}__{unix_time}/ for TensorBoard.
 
 from __future__ import annotations
 
+import copy
+import ctypes
 import dataclasses
 import json
+import mmap
+import multiprocessing
 import os
 import random
+import signal
 import sys
 import time
 from collections import deque
@@ -63,6 +70,8 @@ class Args:
     """parallel environments (the report used 1)"""
     vector_mode: Literal["sync", "async", "native", "envpool"] = "sync"
     """SyncVectorEnv (one process), AsyncVectorEnv (a process per env), gymnasium's numpy-vectorised env (CartPole), or EnvPool"""
+    pipeline: bool = False
+    """step the envs in an actor process beside the learner, at the preset's replay ratio (beyond the report)"""
     total_episodes: int = 500
     """training ends after this many episodes (the report's unit) ..."""
     total_timesteps: int = 10_000_000
@@ -270,15 +279,16 @@ class NumpyQNetwork:
 
 
 class ReplayBuffer:
-    """A ring buffer of transitions in preallocated numpy arrays; the oldest is overwritten first."""
+    """A ring buffer of transitions in preallocated numpy arrays; the oldest is overwritten first.
+    `alloc` is np.zeros, or `shared_zeros` for a memory that an actor process fills."""
 
-    def __init__(self, capacity: int, obs_dim: int, seed: int):
+    def __init__(self, capacity: int, obs_dim: int, seed: int, alloc=np.zeros):
         self.capacity = capacity
-        self.obs = np.zeros((capacity, obs_dim), dtype=np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), dtype=np.float32)
-        self.actions = np.zeros(capacity, dtype=np.int64)
-        self.rewards = np.zeros(capacity, dtype=np.float32)
-        self.terminations = np.zeros(capacity, dtype=np.float32)
+        self.obs = alloc((capacity, obs_dim), dtype=np.float32)
+        self.next_obs = alloc((capacity, obs_dim), dtype=np.float32)
+        self.actions = alloc(capacity, dtype=np.int64)
+        self.rewards = alloc(capacity, dtype=np.float32)
+        self.terminations = alloc(capacity, dtype=np.float32)
         self.pos = 0
         self.size = 0
         self.rng = np.random.default_rng(seed)
@@ -295,9 +305,15 @@ class ReplayBuffer:
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
-    def sample(self, batch_size: int) -> tuple[torch.Tensor, ...]:
-        """Uniformly, with replacement, as torch tensors sharing the sampled arrays' memory."""
-        idx = self.rng.integers(0, self.size, size=batch_size)
+    def sample(self, batch_size: int, skip_next: int = 0) -> tuple[torch.Tensor, ...]:
+        """Uniformly, with replacement, as torch tensors sharing the sampled arrays' memory. With
+        `skip_next`, a full buffer leaves out the slots that the next `skip_next` transitions
+        overwrite, which an actor process may be writing while the learner reads."""
+        if skip_next and self.size == self.capacity:
+            offsets = self.rng.integers(0, self.capacity - skip_next, size=batch_size)
+            idx = (self.pos + skip_next + offsets) % self.capacity
+        else:
+            idx = self.rng.integers(0, self.size, size=batch_size)
         return tuple(
             torch.from_numpy(array[idx])
             for array in (self.obs, self.actions, self.rewards, self.next_obs, self.terminations)
@@ -352,6 +368,280 @@ def steps_crossed(before: int, after: int, every: int) -> int:
     return after // every - before // every
 
 
+def shared_zeros(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A zeroed array in anonymous shared memory: a process forked after this call sees every
+    write to it, nothing appears in /dev/shm, and the kernel frees it with the last process that
+    maps it, however the processes end."""
+    dtype = np.dtype(dtype)
+    count = int(np.prod(shape))
+    return np.frombuffer(mmap.mmap(-1, max(count * dtype.itemsize, 1)), dtype=dtype, count=count).reshape(shape)
+
+
+def write_weights(network: nn.Module, flat: np.ndarray) -> None:
+    """Every parameter of `network`, in order, into the flat float32 array."""
+    offset = 0
+    for parameter in network.parameters():
+        values = parameter.detach().cpu().numpy().ravel()
+        flat[offset:offset + values.size] = values
+        offset += values.size
+
+
+def read_weights(flat: np.ndarray, network: nn.Module) -> None:
+    """The flat array back into `network`'s parameters, in place (numpy views of them see it)."""
+    offset = 0
+    for parameter in network.parameters():
+        values = parameter.detach().numpy()
+        values[...] = flat[offset:offset + values.size].reshape(values.shape)
+        offset += values.size
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux's PR_SET_PDEATHSIG)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
+    except (OSError, AttributeError):  # no prctl: the pipe's end still stops the collector
+        pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def allowed_gradient_steps(global_step: int, learning_from: int, train_frequency: int) -> int:
+    """Gradient steps due by `global_step`: one per multiple of f after `learning_from`, the step
+    count before the first vector step at which learning could start (-1: not yet). The serial
+    loop takes exactly these, so the pipelined learner keeps the preset's replay ratio."""
+    return 0 if learning_from < 0 else global_step // train_frequency - learning_from // train_frequency
+
+
+EPISODE_LOG = 4096  # finished episodes the actor may be ahead of the learner's log; it waits beyond
+
+
+class SharedState:
+    """What the actor and the learner tell each other, in anonymous shared memory (`shared_zeros`):
+    counters, the published weights with their version, and a ring of finished episodes."""
+
+    COUNTERS = ("global_step", "learning_from", "buffer_pos", "buffer_size", "episodes", "episodes_logged",
+                "gradient_steps", "weights_begun", "weights_version", "acting_version", "actor_done", "stop")
+
+    def __init__(self, num_parameters: int):
+        self.counters = shared_zeros((len(self.COUNTERS),), np.int64)
+        self.counters[self.COUNTERS.index("learning_from")] = -1
+        self.weights = shared_zeros((num_parameters,), np.float32)
+        self.phase_seconds = shared_zeros((2,), np.float64)  # the actor's seconds in the env and in acting
+        self.episode_returns = shared_zeros((EPISODE_LOG,), np.float64)
+        self.episode_lengths = shared_zeros((EPISODE_LOG,), np.int64)
+        self.episode_steps = shared_zeros((EPISODE_LOG,), np.int64)
+        self.episode_ended_at = shared_zeros((EPISODE_LOG,), np.float64)
+
+    def __getitem__(self, name: str) -> int:
+        return int(self.counters[self.COUNTERS.index(name)])
+
+    def __setitem__(self, name: str, value: int) -> None:
+        self.counters[self.COUNTERS.index(name)] = value
+
+    def publish(self, q_network: nn.Module, version: int) -> None:
+        """The learner's weights after `version` gradient steps. The two version counters bracket
+        the copy, so a reader can tell a copy it raced with (numpy's stores reach the other
+        process in program order on x86-64)."""
+        self["weights_begun"] = version
+        write_weights(q_network, self.weights)
+        self["weights_version"] = version
+
+    def take_weights(self, q_network: nn.Module, staging: np.ndarray) -> bool:
+        """Copy newer published weights into `q_network`; False where there are none, or where the
+        learner began another copy meanwhile (the actor keeps its weights and tries next step)."""
+        version = self["weights_version"]
+        if version == self["acting_version"]:
+            return False
+        staging[:] = self.weights
+        if self["weights_begun"] != version:
+            return False
+        read_weights(staging, q_network)
+        self["acting_version"] = version
+        return True
+
+
+class ActorFailed(RuntimeError):
+    """The actor process died or raised; the message says how."""
+
+
+class Actor:
+    """--pipeline: an actor process steps the envs with epsilon-greedy numpy acting and writes every
+    transition into the replay memory, shared with the learner, while the learner samples it and
+    takes gradient steps. Each side waits when it runs ahead: the learner when it has taken the
+    gradient steps due (`allowed_gradient_steps`), the actor when more than a vector step's worth
+    are due and not yet taken. Epsilon, C and the learning start keep counting environment
+    steps. The actor ignores Ctrl-C, which the learner handles, and the kernel kills it when the
+    learner dies."""
+
+    def __init__(self, args: Args, run_dir: str, q_network: QNetwork, rb: ReplayBuffer):
+        self.state = SharedState(sum(p.numel() for p in q_network.parameters()))
+        self.state.publish(q_network, 0)
+        acting_network = copy.deepcopy(q_network).cpu()  # the actor never touches the learner's device
+        context = multiprocessing.get_context("fork")  # the shared memory and the objects pass by inheritance
+        self.connection, child_end = context.Pipe()
+        self.process = context.Process(target=run_actor, name="actor", args=(
+            child_end, os.getpid(), args, run_dir, acting_network, rb, self.state))
+        self.process.start()
+        child_end.close()
+
+    def check(self) -> None:
+        """Raise ActorFailed if the actor has died or reported an error."""
+        if self.connection.poll():
+            try:
+                message = self.connection.recv()
+            except (EOFError, OSError):
+                message = None
+            if message is not None:
+                raise ActorFailed(f"the actor process failed: {message[1]}")
+        if not self.process.is_alive() and not self.state["actor_done"]:
+            self.process.join(5)
+            raise ActorFailed(f"the actor process died (exit code {self.process.exitcode})")
+
+    def close(self) -> None:
+        self.state["stop"] = 1
+        self.process.join(30)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.connection.close()
+
+
+def run_actor(connection, parent_pid: int, args: Args, run_dir: str, q_network: QNetwork, rb: ReplayBuffer,
+              state: SharedState) -> None:
+    """The actor process: act, step, store, count episodes, take new weights; wait while the learner
+    is behind on the gradient steps due; stop at the episode or step budget or when told."""
+    die_with_parent(parent_pid)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    envs, interrupted = None, False
+    try:
+        envs = make_vector_env(args, run_dir)
+        envs.action_space.seed(args.seed)
+        acting_q_network = NumpyQNetwork(q_network)
+        staging = np.empty_like(state.weights)
+        explore_rng = np.random.default_rng(args.seed + 1)
+        running_returns, running_lengths = np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=np.int64)
+        autoreset = np.zeros(args.num_envs, dtype=bool)
+        timer = PhaseTimer("env", "act")
+        global_step = episodes = 0
+        epsilon = epsilon_at(0, args.start_e, args.end_e, args.epsilon_decay)
+        slack = -(-args.num_envs // args.train_frequency) + 1  # the gradient steps one vector step makes due
+        obs, _ = envs.reset(seed=args.seed)
+        while episodes < args.total_episodes and global_step < args.total_timesteps:
+            while (allowed_gradient_steps(global_step, state["learning_from"], args.train_frequency)
+                   - state["gradient_steps"] > slack or episodes - state["episodes_logged"] >= EPISODE_LOG):
+                if state["stop"]:
+                    break
+                time.sleep(0.0001)
+            if state["stop"]:
+                interrupted = True
+                break
+            state.take_weights(q_network, staging)
+            with timer("act"):
+                explore = explore_rng.random(args.num_envs) < epsilon
+                if explore.all():
+                    actions = envs.action_space.sample()
+                else:
+                    actions = acting_q_network(obs).argmax(axis=1)
+                    if explore.any():
+                        actions = np.where(explore, envs.action_space.sample(), actions)
+            with timer("env"):
+                next_obs, rewards, terminations, truncations, _ = envs.step(actions)
+            real = ~autoreset
+            rb.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
+            step_before, global_step = global_step, global_step + int(real.sum())
+            running_returns += np.where(real, rewards, 0.0)
+            running_lengths += real
+            dones = terminations | truncations
+            ended_at = time.perf_counter()
+            for i in np.flatnonzero(dones)[:args.total_episodes - episodes]:
+                slot = episodes % EPISODE_LOG
+                state.episode_returns[slot], state.episode_lengths[slot] = running_returns[i], running_lengths[i]
+                state.episode_steps[slot], state.episode_ended_at[slot] = global_step, ended_at
+                episodes += 1
+            running_returns[dones], running_lengths[dones] = 0.0, 0
+            epsilon = epsilon_at(episodes, args.start_e, args.end_e, args.epsilon_decay)
+            autoreset = dones
+            obs = next_obs
+            # what the learner reads: the transitions before the counters that make them visible
+            state.phase_seconds[:] = timer.seconds["env"], timer.seconds["act"]
+            state["buffer_pos"], state["buffer_size"] = rb.pos, rb.size
+            if state["learning_from"] < 0 and global_step >= args.learning_starts and rb.size >= args.batch_size:
+                state["learning_from"] = step_before
+            state["episodes"], state["global_step"] = episodes, global_step
+    except (EOFError, OSError):  # the learner is gone
+        pass
+    except Exception as error:  # an env that raised: the learner reports it and stops
+        try:
+            connection.send(("error", f"{type(error).__name__}: {error}"))
+        except OSError:
+            pass
+    finally:
+        state["actor_done"] = 1
+        if envs is not None:
+            close_envs(envs, args.vector_mode, interrupted)
+
+
+def learn_beside_actor(actor: Actor, args: Args, q_network: QNetwork, target_network: QNetwork,
+                       optimizer: torch.optim.Optimizer, rb: ReplayBuffer, device: torch.device, episodes: Episodes,
+                       timer: PhaseTimer, progress: Progress, writer: SummaryWriter, start_time: float,
+                       counts: dict) -> None:
+    """The learner's loop with --pipeline: log the episodes the actor finished, take the gradient
+    steps that are due, sync the target network as their environment steps cross multiples of C,
+    publish the weights after each; `counts` holds the global and gradient steps as they grow."""
+    state = actor.state
+    logged_step = 0
+    env_seconds = act_seconds = 0.0
+    while True:
+        finished = state["actor_done"]  # read first: once it is set, the step count is final
+        global_step = state["global_step"]
+        while counts["episodes"] < state["episodes"]:
+            slot = counts["episodes"] % EPISODE_LOG
+            episodes.record(float(state.episode_returns[slot]), int(state.episode_lengths[slot]),
+                            int(state.episode_steps[slot]), float(state.episode_ended_at[slot]))
+            counts["episodes"] += 1
+            state["episodes_logged"] = counts["episodes"]
+            writer.add_scalar("charts/epsilon", epsilon_at(counts["episodes"], args.start_e, args.end_e,
+                                                           args.epsilon_decay), int(state.episode_steps[slot]))
+            progress.update(counts["episodes"], global_step, episodes.recent_mean(),
+                            int(global_step / (time.perf_counter() - start_time)))
+        due = allowed_gradient_steps(global_step, state["learning_from"], args.train_frequency)
+        if counts["gradient_steps"] < due:
+            with timer("update"):
+                rb.pos, rb.size = state["buffer_pos"], state["buffer_size"]
+                batch = tuple(t.to(device) for t in rb.sample(args.batch_size, skip_next=2 * args.num_envs))
+                loss, q_taken = gradient_step(q_network, target_network, optimizer, batch, args.gamma, args.double_q)
+                counts["gradient_steps"] += 1
+                # the environment step at which the serial loop takes this gradient step
+                step = args.train_frequency * (state["learning_from"] // args.train_frequency
+                                               + counts["gradient_steps"])
+                if steps_crossed(step - args.train_frequency, step, args.target_network_frequency):
+                    target_network.load_state_dict(q_network.state_dict())
+                state.publish(q_network, counts["gradient_steps"])
+                state["gradient_steps"] = counts["gradient_steps"]
+            if counts["gradient_steps"] % 100 == 0:
+                writer.add_scalar("losses/td_loss", loss.item(), step)
+                writer.add_scalar("losses/q_values", q_taken.item(), step)
+        elif finished:
+            break
+        else:
+            actor.check()
+            time.sleep(0.0001)
+        counts["global_step"] = global_step
+        if steps_crossed(logged_step, global_step, 1000):
+            logged_step = global_step
+            timer.add("env", state.phase_seconds[0] - env_seconds)
+            timer.add("act", state.phase_seconds[1] - act_seconds)
+            env_seconds, act_seconds = float(state.phase_seconds[0]), float(state.phase_seconds[1])
+            writer.add_scalar("charts/SPS", int(global_step / (time.perf_counter() - start_time)), global_step)
+            writer.add_scalar("charts/policy_lag", counts["gradient_steps"] - state["acting_version"], global_step)
+            if state["learning_from"] >= 0 and global_step > state["learning_from"]:
+                writer.add_scalar("charts/replay_ratio", counts["gradient_steps"] * args.batch_size
+                                  / (global_step - state["learning_from"]), global_step)
+            timer.log(writer, global_step)
+    counts["global_step"] = state["global_step"]
+    actor.check()
+
+
 def best_recent_mean(returns: list[float], window: int = 100) -> tuple[float, int]:
     """The best mean return over `window` consecutive episodes (over all of them while there are
     fewer) and the 1-based number of the episode that closes the first such window; (nan, 0)
@@ -382,19 +672,26 @@ class Episodes:
         self.running_returns += np.where(real, rewards, 0.0)
         self.running_lengths += real
 
-    def end(self, dones: np.ndarray, global_step: int, limit: int) -> None:
-        """Count and log the episodes that `dones` ends, at most `limit` of them (the episode budget)."""
-        for i in np.flatnonzero(dones)[:limit]:
-            ret = float(self.running_returns[i])
-            self.returns.append(ret)
-            self.steps.append(global_step)
-            self.seconds.append(time.perf_counter() - self.start_time)
-            self.recent.append(ret)
-            self.writer.add_scalar("charts/episodic_return", ret, global_step)
-            self.writer.add_scalar("charts/episodic_length", int(self.running_lengths[i]), global_step)
-            self.writer.add_scalar("charts/episodic_return_by_episode", ret, len(self.returns))
+    def end(self, dones: np.ndarray, global_step: int, limit: int) -> list[int]:
+        """Count and log the episodes that `dones` ends, at most `limit` of them (the episode
+        budget); return the envs whose episodes were counted."""
+        counted = np.flatnonzero(dones)[:limit]
+        for i in counted:
+            self.record(float(self.running_returns[i]), int(self.running_lengths[i]), global_step,
+                        time.perf_counter())
         self.running_returns[dones] = 0.0
         self.running_lengths[dones] = 0
+        return list(counted)
+
+    def record(self, ret: float, length: int, global_step: int, ended_at: float) -> None:
+        """One finished episode, ended at `ended_at` (a time.perf_counter() value)."""
+        self.returns.append(ret)
+        self.steps.append(global_step)
+        self.seconds.append(ended_at - self.start_time)
+        self.recent.append(ret)
+        self.writer.add_scalar("charts/episodic_return", ret, global_step)
+        self.writer.add_scalar("charts/episodic_length", length, global_step)
+        self.writer.add_scalar("charts/episodic_return_by_episode", ret, len(self.returns))
 
     def recent_mean(self, empty: float = float("nan")) -> float:
         return float(np.mean(self.recent)) if self.recent else empty
@@ -526,7 +823,7 @@ def main(args: Args) -> dict:
     """Train; return the run's summary (see `run_summary`), with the trained network and the
     replay buffer under "objects"."""
     check_args(args)
-    check_env(args.env_id)
+    observation_space, action_space = check_env(args.env_id)
     check_vector_mode(args)
     run_dir = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
     writer = SummaryWriter(run_dir)
@@ -545,10 +842,7 @@ def main(args: Args) -> dict:
     if args.cuda and device.type == "cpu":
         print("CUDA is not available; training on the CPU", file=sys.stderr)
 
-    envs = make_vector_env(args, run_dir)
-    envs.action_space.seed(args.seed)
-    obs_dim = int(np.prod(envs.single_observation_space.shape))
-    n_actions = int(envs.single_action_space.n)
+    obs_dim, n_actions = int(np.prod(observation_space.shape)), int(action_space.n)
     q_network = QNetwork(obs_dim, n_actions, args.hidden_size).to(device)
     target_network = QNetwork(obs_dim, n_actions, args.hidden_size).to(device)
     target_network.load_state_dict(q_network.state_dict())
@@ -556,8 +850,13 @@ def main(args: Args) -> dict:
     # (benchmarks/results/update_cost.md)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
     acting_q_network = NumpyQNetwork(q_network)
-    rb = ReplayBuffer(args.buffer_size, obs_dim, args.seed)
+    rb = ReplayBuffer(args.buffer_size, obs_dim, args.seed, alloc=shared_zeros if args.pipeline else np.zeros)
     explore_rng = np.random.default_rng(args.seed + 1)
+    if args.pipeline:  # the actor process makes the envs and the acting copy of the network
+        envs, actor = None, Actor(args, run_dir, q_network, rb)
+    else:
+        envs, actor = make_vector_env(args, run_dir), None
+        envs.action_space.seed(args.seed)
 
     global_step = gradient_steps = 0
     epsilon = epsilon_at(0, args.start_e, args.end_e, args.epsilon_decay)
@@ -566,13 +865,18 @@ def main(args: Args) -> dict:
     autoreset = np.zeros(args.num_envs, dtype=bool)
     progress = Progress(args.total_episodes, args.total_timesteps)
     timer = PhaseTimer("env", "act", "update")
-    interrupted = False
+    interrupted, failure = False, None
     start_time = time.perf_counter()
     episodes = Episodes(args.num_envs, writer, start_time)
+    counts = {"global_step": 0, "gradient_steps": 0, "episodes": 0}  # as --pipeline's learner counts them
 
-    obs, _ = envs.reset(seed=args.seed)
+    obs = None if args.pipeline else envs.reset(seed=args.seed)[0]
     try:
-        while len(episodes.returns) < args.total_episodes and global_step < args.total_timesteps:
+        if args.pipeline:
+            learn_beside_actor(actor, args, q_network, target_network, optimizer, rb, device, episodes, timer,
+                               progress, writer, start_time, counts)
+        while (not args.pipeline and len(episodes.returns) < args.total_episodes
+               and global_step < args.total_timesteps):
             # --- act: epsilon-greedy, each env exploring on its own draw
             with timer("act"):
                 explore = explore_rng.random(args.num_envs) < epsilon
@@ -620,24 +924,34 @@ def main(args: Args) -> dict:
                 timer.log(writer, global_step)
     except KeyboardInterrupt:
         interrupted = True
+        global_step = max(global_step, counts["global_step"])
         print(f"\ninterrupted at step {global_step}, episode {len(episodes.returns)}; closing the run", file=sys.stderr)
+    except ActorFailed as error:
+        failure = str(error)
+        print(f"\n{failure}; stopping the run at step {counts['global_step']}", file=sys.stderr)
     finally:
         # --- teardown: whatever stopped the loop, the log and the model are kept
+        if args.pipeline:
+            global_step, gradient_steps = counts["global_step"], counts["gradient_steps"]
+            actor.close()
+            rb.pos, rb.size = actor.state["buffer_pos"], actor.state["buffer_size"]
+        else:
+            close_envs(envs, args.vector_mode, interrupted)
         sps = int(global_step / max(time.perf_counter() - start_time, 1e-9))
         writer.add_scalar("charts/SPS", sps, global_step)
         progress.update(len(episodes.returns), global_step, episodes.recent_mean(empty=0.0), sps)
         progress.close()
-        close_envs(envs, args.vector_mode, interrupted)
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model") if args.save_model else None
         if model_path:
             torch.save(q_network.state_dict(), model_path)
         writer.flush()
 
-    eval_returns = evaluate(q_network, args, device, writer) if args.eval_episodes and not interrupted else None
+    stopped = interrupted or failure is not None
+    eval_returns = evaluate(q_network, args, device, writer) if args.eval_episodes and not stopped else None
     writer.close()
     summary = run_summary(run_dir, episodes, global_step, sps, start_time, gradient_steps=gradient_steps,
-                          interrupted=interrupted, model_path=model_path, eval_returns=eval_returns)
-    if not interrupted:
+                          interrupted=interrupted, failure=failure, model_path=model_path, eval_returns=eval_returns)
+    if not stopped:
         mark_completed(run_dir, summary)
     return {**summary, "objects": {"q_network": q_network, "replay_buffer": rb}}
 
@@ -696,18 +1010,20 @@ def check_args(args: Args) -> None:
         raise ValueError("--learning-starts and --eval-episodes cannot be negative")
 
 
-def check_env(env_id: str) -> None:
-    """Raise ValueError unless env_id names a registered environment with discrete actions."""
+def check_env(env_id: str) -> tuple[gym.Space, gym.Space]:
+    """Raise ValueError unless env_id names a registered environment with discrete actions;
+    return its observation and action spaces."""
     if env_id not in gym.registry:
         raise ValueError(f"unknown environment id '{env_id}' (not in gymnasium's registry)")
     try:
         env = gym.make(env_id)
     except gym.error.Error as error:  # a registered env whose dependency is missing
         raise ValueError(f"cannot make '{env_id}': {error}") from None
-    action_space = env.action_space
+    observation_space, action_space = env.observation_space, env.action_space
     env.close()
     if not isinstance(action_space, gym.spaces.Discrete):
         raise ValueError(f"DDQN needs a discrete action space; '{env_id}' has {action_space}")
+    return observation_space, action_space
 
 
 def check_vector_mode(args: Args) -> None:
@@ -734,4 +1050,4 @@ if __name__ == "__main__":
           f"{summary['best_recent_return']:.1f}, reached at episode {summary['best_recent_return_episode']} "
           f"(step {summary['best_recent_return_step']})")
     print(f"view it with: tensorboard --logdir {os.path.dirname(summary['run_dir'])}")
-    sys.exit(130 if summary["interrupted"] else 0)
+    sys.exit(130 if summary["interrupted"] else 1 if summary["failure"] else 0)

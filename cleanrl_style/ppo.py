@@ -72,7 +72,7 @@ class Args:
     vector_mode: Literal["sync", "async", "native", "envpool"] = "sync"
     """SyncVectorEnv (one process), AsyncVectorEnv (a process per env), gymnasium's numpy-vectorised env (CartPole), or EnvPool"""
     pipeline: bool = False
-    """a collector process fills the next rollout while the learner updates on the last one, acting one update behind (beyond the report)"""
+    """collect the next rollout in a second process while the learner updates, one update behind (beyond the report)"""
     max_episode_steps: int = 300
     """time limit of one episode (the report's max_ep_len)"""
     update_timesteps: int = 900
@@ -660,19 +660,19 @@ class Pipeline:
         self.connection.close()
 
 
-def write_weights(agent: Agent, flat: np.ndarray) -> None:
-    """Every parameter of `agent`, in order, into the flat float32 array."""
+def write_weights(network: nn.Module, flat: np.ndarray) -> None:
+    """Every parameter of `network`, in order, into the flat float32 array."""
     offset = 0
-    for parameter in agent.parameters():
+    for parameter in network.parameters():
         values = parameter.detach().cpu().numpy().ravel()
         flat[offset:offset + values.size] = values
         offset += values.size
 
 
-def read_weights(flat: np.ndarray, agent: Agent) -> None:
-    """The flat array back into `agent`'s parameters, in place (numpy views of them see it)."""
+def read_weights(flat: np.ndarray, network: nn.Module) -> None:
+    """The flat array back into `network`'s parameters, in place (numpy views of them see it)."""
     offset = 0
-    for parameter in agent.parameters():
+    for parameter in network.parameters():
         values = parameter.detach().numpy()
         values[...] = flat[offset:offset + values.size].reshape(values.shape)
         offset += values.size

@@ -8,7 +8,7 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from common import load_script  # noqa: E402
-from helpers import register_counting_env  # noqa: E402
+from helpers import register_test_envs  # noqa: E402
 
 DEFAULT_LEARNING_SEEDS = "1"
 
@@ -44,13 +44,13 @@ def pytest_generate_tests(metafunc):
 
 @pytest.fixture(scope="session")
 def ddqn():
-    register_counting_env()
+    register_test_envs()
     return load_script("ddqn")
 
 
 @pytest.fixture(scope="session")
 def ppo():
-    register_counting_env()
+    register_test_envs()
     return load_script("ppo")
 
 

@@ -22,6 +22,7 @@ import common  # benchmarks/, put on the path by conftest.py
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COUNTING_ENV_ID = "CountingEnv-v0"
+FAILING_ENV_ID = "FailingEnv-v0"
 
 
 class CountingEnv(gym.Env):
@@ -64,9 +65,30 @@ def hand_built_rollout(script, *action_dims):
     return rollout
 
 
-def register_counting_env() -> None:
+class FailingEnv(gym.Env):
+    """CartPole that raises at its 50th step, as a broken simulator would."""
+
+    def __init__(self):
+        self.env = gym.make("CartPole-v1")
+        self.observation_space, self.action_space = self.env.observation_space, self.env.action_space
+        self.steps = 0
+
+    def reset(self, *, seed=None, options=None):
+        return self.env.reset(seed=seed)
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps == 50:
+            raise RuntimeError("the simulator broke")
+        return self.env.step(action)
+
+
+def register_test_envs() -> None:
+    """CountingEnv and FailingEnv, registered in this process (a forked worker inherits them)."""
     if COUNTING_ENV_ID not in gym.registry:
         gym.register(COUNTING_ENV_ID, entry_point=CountingEnv)
+    if FAILING_ENV_ID not in gym.registry:
+        gym.register(FAILING_ENV_ID, entry_point=FailingEnv)
 
 
 def event_file(run_dir: str) -> str:

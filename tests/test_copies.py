@@ -8,11 +8,11 @@ import inspect
 import pytest
 
 IN_ALL_THREE = ["Preset", "make_env", "make_vector_env", "EnvPoolVectorEnv", "best_recent_mean", "PhaseTimer",
-                "close_envs", "run_summary", "mark_completed", "check_vector_mode"]
+                "close_envs", "run_summary", "mark_completed", "check_vector_mode", "shared_zeros", "write_weights",
+                "read_weights", "die_with_parent"]
 IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "RunningMeanStd", "cut_value_weights", "discounted_returns",
                "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "explained_variance",
-               "Episodes", "Progress", "save_model", "named", "shared_zeros", "CollectorFailed", "write_weights",
-               "read_weights", "die_with_parent", "run_collector"]
+               "Episodes", "Progress", "save_model", "named", "CollectorFailed", "run_collector"]
 
 
 @pytest.mark.parametrize("name", IN_ALL_THREE)

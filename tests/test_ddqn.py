@@ -5,14 +5,16 @@ import dataclasses
 import json
 import os
 import re
+import signal
 
 import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
-                     assert_marked_completed, assert_presets_are_valid, assert_seed_determines_run, assert_time_shares,
-                     interrupt_run, read_events, run_from_shell, scalar_tags, text_tags)
+from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned,
+                     assert_cli_error, assert_gone, assert_marked_completed, assert_presets_are_valid,
+                     assert_seed_determines_run, assert_time_shares, descendants, finish_run, interrupt_run,
+                     read_events, run_from_shell, scalar_tags, shared_memory_entries, start_run, text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -143,11 +145,12 @@ def stored_transitions(rb):
     return rb.obs[: rb.size], rb.next_obs[: rb.size], rb.rewards[: rb.size], rb.terminations[: rb.size]
 
 
-@pytest.mark.parametrize("vector_mode", ["sync", "async"])
-def test_autoreset_boundaries_match_a_hand_count(ddqn, tmp_path, vector_mode):
+@pytest.mark.parametrize("vector_mode, pipeline", [("sync", False), ("async", False), ("sync", True)])
+def test_autoreset_boundaries_match_a_hand_count(ddqn, tmp_path, vector_mode, pipeline):
     # env 0 (L=3) ends at vector steps 3, 7, 11; env 1 (L=4) at 4, 9, 14; each end is followed by
     # one autoreset step that is no transition. Six episodes end at step 14, after 11 + 12 transitions.
-    summary = ddqn.main(counting_args(ddqn, tmp_path, vector_mode=vector_mode))
+    # With --pipeline the actor process stores them into the shared memory that the test reads.
+    summary = ddqn.main(counting_args(ddqn, tmp_path, vector_mode=vector_mode, pipeline=pipeline))
     assert summary["episode_returns"] == [6.0, 10.0, 6.0, 10.0, 6.0, 10.0]
     assert summary["global_step"] == 23
     assert summary["episode_steps"] == [6, 7, 12, 15, 18, 23]
@@ -341,6 +344,75 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole.cleanrl_model"))
     assert f"run folder: {run_dir}" in out and "best 100-episode mean" in out
     assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
+
+
+# --- --pipeline: an actor process beside the learner ---------------------------------------------
+
+
+def test_pipelined_run_holds_the_replay_ratio_and_logs_every_tag(ddqn, tmp_path):
+    before = shared_memory_entries()
+    summary = ddqn.main(ddqn.cli(["cartpole-fast", "--pipeline", "--total-timesteps", "20000", "--save-model",
+                                  "--runs-dir", str(tmp_path)]))
+    assert summary["failure"] is None and summary["global_step"] >= 20000
+    assert TAGS | {"charts/policy_lag", "charts/replay_ratio"} <= scalar_tags(summary["run_dir"])
+    events = read_events(summary["run_dir"])
+    # transitions sampled per env step: batch 64 every f=16 steps, 4; the learner and the actor
+    # each wait when they run ahead, so every log stays within 5% of it
+    ratios = np.array([event.value for event in events.Scalars("charts/replay_ratio")])
+    assert len(ratios) >= 10 and np.all(np.abs(ratios / 4.0 - 1) <= 0.05), ratios
+    assert all(event.value >= 0 for event in events.Scalars("charts/policy_lag"))
+    by_episode = [event.step for event in events.Scalars("charts/episodic_return_by_episode")]
+    assert by_episode == list(range(1, summary["episodes"] + 1))
+    assert_time_shares(summary["run_dir"], overlapping=True)
+    assert os.path.exists(summary["model_path"])
+    assert_marked_completed(summary)
+    assert_gone(descendants(os.getpid()))
+    assert shared_memory_entries() <= before
+
+
+def test_an_env_that_raises_in_the_actor_stops_the_run(ddqn, tmp_path, capsys):
+    summary = ddqn.main(dataclasses.replace(short_args(ddqn, tmp_path, "--pipeline"), env_id=FAILING_ENV_ID))
+    assert summary["failure"] == "the actor process failed: RuntimeError: the simulator broke"
+    assert summary["global_step"] == 49  # the steps it took and stored before
+    assert "the actor process failed: RuntimeError: the simulator broke; stopping the run" in capsys.readouterr().err
+    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
+    assert_gone(descendants(os.getpid()))
+
+
+def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
+    before = shared_memory_entries()
+    returncode, out, err, run_dir = interrupt_run(
+        "ddqn", ["cartpole-fast", "--pipeline", "--save-model", "--total-episodes", "100000"], tmp_path)
+    assert returncode == 130 and "Traceback" not in err, err
+    episodes = int(re.search(r"interrupted at step \d+, episode (\d+)", err).group(1))
+    logged = read_events(run_dir).Scalars("charts/episodic_return_by_episode")
+    assert episodes >= 1 and [event.step for event in logged] == list(range(1, episodes + 1))
+    assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole-fast.cleanrl_model"))
+    assert shared_memory_entries() <= before
+
+
+def test_a_killed_actor_stops_the_learner_with_one_line(tmp_path):
+    before = shared_memory_entries()
+    process, seen = start_run("ddqn", ["cartpole-fast", "--pipeline", "--save-model"], tmp_path)
+    (actor,) = descendants(process.pid)
+    os.kill(actor, signal.SIGKILL)
+    returncode, out, err, run_dir = finish_run(process, seen, tmp_path)
+    assert returncode == 1 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("the actor process died (exit code -9); stopping the run")
+    assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole-fast.cleanrl_model"))
+    assert not os.path.exists(os.path.join(run_dir, "completed.json"))
+    assert_gone({actor})
+    assert shared_memory_entries() <= before
+
+
+def test_a_killed_learner_takes_its_actor_with_it(tmp_path):
+    process, _ = start_run("ddqn", ["cartpole-fast", "--pipeline", "--num-envs", "2", "--vector-mode", "async"],
+                           tmp_path)
+    workers = descendants(process.pid)  # the actor and its two env processes
+    assert len(workers) == 3
+    process.kill()
+    process.wait()
+    assert_gone(workers, within=2.0)
 
 
 # --- learning -----------------------------------------------------------------------------------

@@ -5,12 +5,11 @@ import dataclasses
 import os
 import signal
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
+from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
                      assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
                      assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
                      finish_run, hand_built_rollout, interrupt_run, read_events, scalar_tags, shared_memory_entries,
@@ -328,29 +327,9 @@ def test_serial_run_logs_no_lag(ppo, tmp_path):
     assert {event.value for event in read_events(summary["run_dir"]).Scalars("charts/policy_lag")} == {0}
 
 
-class FailingEnv(gym.Env):
-    """CartPole that raises at its 50th step, as a broken env would."""
-
-    def __init__(self):
-        self.env = gym.make("CartPole-v1")
-        self.observation_space, self.action_space = self.env.observation_space, self.env.action_space
-        self.steps = 0
-
-    def reset(self, *, seed=None, options=None):
-        return self.env.reset(seed=seed)
-
-    def step(self, action):
-        self.steps += 1
-        if self.steps == 50:
-            raise RuntimeError("the simulator broke")
-        return self.env.step(action)
-
-
 def test_an_env_that_raises_in_the_collector_stops_the_run(ppo, tmp_path, capsys):
-    if "FailingEnv-v0" not in gym.registry:
-        gym.register("FailingEnv-v0", entry_point=FailingEnv)
     args = dataclasses.replace(short_args(ppo, tmp_path, "--pipeline", "--update-timesteps", "20"),
-                               env_id="FailingEnv-v0")
+                               env_id=FAILING_ENV_ID)
     summary = ppo.main(args)
     assert summary["failure"] == "the collector process failed: RuntimeError: the simulator broke"
     assert summary["updates"] == 2  # the rollouts it handed over before, 20 steps each
