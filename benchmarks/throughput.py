@@ -12,11 +12,11 @@ one process and one after the other:
      envs, as for the ceiling) or over env steps after learning starts (DDQN);
   3. where the trainer's wall time goes, as the script logs it: env step, action selection,
      update (returns and advantages included), and the rest (storage, bookkeeping, logging);
-     with --pipeline (PPO) the collector's env and acting seconds overlap the learner's update,
-     so there is no "rest" and the shares may sum past 1;
+     with --pipeline the collector's (PPO) or actor's (DDQN) env and acting seconds overlap the
+     learner's update, so there is no "rest" and the shares may sum past 1;
   4. the cores it keeps busy: the CPU seconds of the trainer's whole process tree (its collector
      and env processes included) over the wall seconds of its `main`.
-PPO cases run serial and, where `--pipelines` asks, pipelined (`--pipeline`).
+Every case runs serial and, where `--pipelines` asks, pipelined (`--pipeline`).
 For ddqn it also times the script's full gradient step against a bare forward + backward +
 Adam step of the same network on the same batch size.
 
@@ -64,7 +64,7 @@ class Config:
     ceiling_steps: int = 30_000
     """env steps of the random-action ceiling"""
     pipelines: list[bool] = field(default_factory=lambda: [False, True])
-    """PPO cases: serial (False) and pipelined (True) runs"""
+    """serial (False) and pipelined (True) runs of each case"""
     floor_iterations: int = 2000
     """ddqn: gradient steps timed for the update floor"""
     quick: bool = False
@@ -289,7 +289,7 @@ def write(rows: list[dict], floors: list[dict], output: str) -> None:
     lines = [
         f"Measured on {os.cpu_count()} CPU cores, torch {torch.__version__}, one torch thread. "
         "Steps are vector steps x envs for both columns; shares are of the trainer's wall time "
-        "(pipelined: the collector's env and act seconds overlap the learner's update); cores busy are the "
+        "(pipelined: the second process's env and act seconds overlap the learner's update); cores busy are the "
         "CPU seconds of the trainer's process tree over its wall seconds.",
         "",
         "| case | env | mode | envs | pipeline | ceiling SPS | trainer SPS | trainer/ceiling | cores busy "

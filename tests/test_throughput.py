@@ -12,10 +12,9 @@ def test_quick_mode_writes_the_table_the_csv_and_the_plot(tmp_path):
     rows = throughput.main(throughput.Config(quick=True, vector_modes=["sync", "native"], output=output))
     with open(output + ".csv") as f:
         written = list(csv.DictReader(f))
-    # native exists for CartPole only, so BipedalWalker has sync rows alone; DDQN has no pipeline
+    # native exists for CartPole only, so BipedalWalker has sync rows alone
     expected = {(case, mode, n, pipeline) for case in throughput.QUICK_CASES for mode in ("sync", "native")
-                for n in (1, 2) for pipeline in (False, True)
-                if (mode == "sync" or "cartpole" in case) and not (pipeline and case.startswith("ddqn"))}
+                for n in (1, 2) for pipeline in (False, True) if mode == "sync" or "cartpole" in case}
     assert {(row["case"], row["vector_mode"], int(row["num_envs"]), row["pipeline"] == "True")
             for row in written} == expected
     assert len(rows) == len(written)
@@ -32,4 +31,5 @@ def test_quick_mode_writes_the_table_the_csv_and_the_plot(tmp_path):
     table = open(output + ".md").read()
     assert "| ddqn:cartpole | CartPole-v1 | native | 2 | no |" in table and "full/bare" in table
     assert "| ppo:cartpole | CartPole-v1 | sync | 2 | yes |" in table
+    assert "| ddqn:cartpole | CartPole-v1 | sync | 1 | yes |" in table
     assert os.path.getsize(output + ".png") > 10_000
