@@ -924,16 +924,16 @@ def main(args: Args) -> dict:
                 timer.log(writer, global_step)
     except KeyboardInterrupt:
         interrupted = True
-        global_step = max(global_step, counts["global_step"])
+        global_step = actor.state["global_step"] if args.pipeline else global_step
         print(f"\ninterrupted at step {global_step}, episode {len(episodes.returns)}; closing the run", file=sys.stderr)
     except ActorFailed as error:
         failure = str(error)
-        print(f"\n{failure}; stopping the run at step {counts['global_step']}", file=sys.stderr)
+        print(f"\n{failure}; stopping the run at step {actor.state['global_step']}", file=sys.stderr)
     finally:
         # --- teardown: whatever stopped the loop, the log and the model are kept
         if args.pipeline:
-            global_step, gradient_steps = counts["global_step"], counts["gradient_steps"]
             actor.close()
+            global_step, gradient_steps = actor.state["global_step"], counts["gradient_steps"]
             rb.pos, rb.size = actor.state["buffer_pos"], actor.state["buffer_size"]
         else:
             close_envs(envs, args.vector_mode, interrupted)
