@@ -8,9 +8,9 @@ and the seed follows another trajectory; on this machine it behaves like some ot
 is set well below every one of seeds 1-20 here, on statistics that do not care whether a seed held its
 best to the end: the best 100-episode mean and the number of episodes that reach CartPole's
 500-step limit. The last-100 mean is shown beside them, for what it is: a seed that learned and then
-forgot ends high on one machine and low on another. Ten seeds were not enough: seeds 11-20 took
-the lowest best mean from 500.0 to 465.0 and the fewest 500-step episodes from 197 to 97, so the
-bars keep a wide margin below the lowest of twenty.
+forgot ends high on one machine and low on another. Ten seeds were once not enough (seeds 11-20
+held a late learner with half the 500-step episodes of the first ten), so the bars rest on twenty
+and keep a wide margin below the lowest of them.
 
 Each case runs as a sweep of reproduce.py (runs/<sweep>/...); the table and the per-seed values go
 to results/learning_bars.md and results/learning_bars.json, which the tests read to check that

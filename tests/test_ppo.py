@@ -379,10 +379,10 @@ def test_a_killed_learner_takes_its_collector_with_it(tmp_path, vector_mode):
 
 
 # The `cartpole` preset (the report's LunarLander setting on CartPole) at 100k steps, on seeds
-# 1-20: a best 100-episode mean of 409.6 to 483.6 and 66 to 140 episodes at the 500-step limit,
-# where the last-100 mean (326.1 to 481.7) depends more on where the run happens to stop
-# (benchmarks/results/learning_bars.md). The bars sit at about 60% and a quarter of the lowest;
-# random play averages about 22 and never reaches 500.
+# 1-20: a best 100-episode mean of 369.0 to 488.1 and 39 to 127 episodes at the 500-step limit,
+# where the last-100 mean (369.0 to 488.1) depends more on where the run happens to stop
+# (benchmarks/results/learning_bars.md). The bars sit at about two thirds and two fifths of the
+# lowest; random play averages about 22 and never reaches 500.
 CARTPOLE_BEST_MEAN_BAR = 250
 CARTPOLE_FULL_EPISODES_BAR = 15
 
