@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from torch.utils.tensorboard import SummaryWriter
 
 import common  # benchmarks/, put on the path by conftest.py
 
@@ -299,3 +300,17 @@ def assert_pipeline_hands_over_serial_rollouts(script, args, agent, obs_dim: int
     finally:
         serial.close(False)
         pipeline.close(False)
+
+
+def write_returns(run_dir, returns, steps, episode_seconds=None, **summary_fields):
+    """A hand-built finished run: its episodic returns at `steps` in a TensorBoard file, and a
+    completed.json with 12.5 wall seconds, `episode_seconds` if given, and `summary_fields`."""
+    writer = SummaryWriter(run_dir)
+    for ret, step in zip(returns, steps):
+        writer.add_scalar(common.RETURN_TAG, ret, step)
+    writer.close()
+    summary = {"global_step": int(steps[-1]), "seconds": 12.5, **summary_fields}
+    if episode_seconds is not None:
+        summary["episode_seconds"] = list(episode_seconds)
+    with open(os.path.join(run_dir, "completed.json"), "w") as f:
+        json.dump(summary, f)

@@ -13,12 +13,11 @@ import time
 
 import numpy as np
 import pytest
-from torch.utils.tensorboard import SummaryWriter
 
 import common
 import plot
 import reproduce
-from helpers import ROOT, default_sigint
+from helpers import ROOT, default_sigint, write_returns
 
 TINY = ["ddqn:cartpole", "ddqn:cartpole-buffer-500"]
 TINY_FLAGS = "--total-timesteps 300"
@@ -176,18 +175,6 @@ def test_failures_are_listed_in_the_sweeps_order_not_the_order_they_ended(tmp_pa
     outcome = reproduce.sweep(config, jobs, make_backend=LastFirstBackend)
     assert [job for job, _, _ in outcome["failed"]] == jobs
     assert all(tail == ["(no log)"] for _, _, tail in outcome["failed"])
-
-
-def write_returns(run_dir, returns, steps, episode_seconds=None):
-    writer = SummaryWriter(run_dir)
-    for ret, step in zip(returns, steps):
-        writer.add_scalar(common.RETURN_TAG, ret, step)
-    writer.close()
-    summary = {"global_step": int(steps[-1]), "seconds": 12.5}
-    if episode_seconds is not None:
-        summary["episode_seconds"] = list(episode_seconds)
-    with open(os.path.join(run_dir, "completed.json"), "w") as f:
-        json.dump(summary, f)
 
 
 def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
