@@ -154,12 +154,13 @@ def save(fig, folder: str, name: str) -> str:
 
 def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
     """One row per preset: seeds, final return (mean +/- std over seeds), steps, episodes, wall
-    seconds, and the wall seconds at which the 100-episode mean first reached the env's SOLVED level
+    seconds, SPS (the scripts' own, where they wrote it), and the wall seconds at which the 100-episode mean first reached the env's SOLVED level
     (the mean over the seeds that reached it, and how many did)."""
     rows = []
     for (script, preset), seeds in sorted(runs.items()):
         finals = [final_return(run, config.final_window) for run in seeds]
         seconds = [run.summary.get("seconds", float("nan")) for run in seeds]
+        sps = [run.summary["sps"] for run in seeds if "sps" in run.summary]
         env_id = script_presets(script, config.scripts_dir)[preset].args.env_id
         level = SOLVED.get(env_id)
         reached = [] if level is None else [
@@ -169,7 +170,7 @@ def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
             "final_return_mean": round(float(np.mean(finals)), 1), "final_return_std": round(float(np.std(finals)), 1),
             "steps": int(np.mean([run.summary.get("global_step", run.steps[-1] if len(run.steps) else 0) for run in seeds])),
             "episodes": int(np.mean([len(run.returns) for run in seeds])),
-            "wall_seconds": round(float(np.mean(seconds)), 1),
+            "wall_seconds": round(float(np.mean(seconds)), 1), "sps": int(np.mean(sps)) if sps else "",
             "solved_at": SOLVED.get(env_id, ""), "seeds_solved": len(reached),
             "seconds_to_solve": round(float(np.mean(reached)), 1) if reached else "",
         })
@@ -191,10 +192,10 @@ def write_table(rows: list[dict], folder: str) -> list[str]:
         writer.writeheader()
         writer.writerows(rows)
     lines = ["| script | preset | env | seeds | final return (last 100 episodes) | steps | episodes | wall s "
-             "| s to reach the solved level |", "|-|-|-|-|-|-|-|-|-|"]
+             "| SPS | s to reach the solved level |", "|-|-|-|-|-|-|-|-|-|-|"]
     lines += [f"| {r['script']} | {r['preset']} | {r['env_id']} | {r['seeds']} | "
               f"{r['final_return_mean']:.1f} +/- {r['final_return_std']:.1f} | {r['steps']} | {r['episodes']} | "
-              f"{r['wall_seconds']:.0f} | {solved_text(r)} |" for r in rows]
+              f"{r['wall_seconds']:.0f} | {r['sps'] if r['sps'] != '' else '-'} | {solved_text(r)} |" for r in rows]
     with open(md_path, "w") as f:
         f.write("\n".join(lines) + "\n")
     return [md_path, csv_path]

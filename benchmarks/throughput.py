@@ -81,8 +81,8 @@ def case_args(script, preset: str, mode: str, num_envs: int, runs_dir: str, quic
         return None
     args = dataclasses.replace(script.PRESETS[preset].args, vector_mode=mode, num_envs=num_envs, runs_dir=runs_dir,
                                torch_threads=1, capture_video=False, save_model=False, eval_episodes=0)
-    if pipeline:
-        args = dataclasses.replace(args, pipeline=True)
+    if hasattr(args, "pipeline"):  # as asked, whatever the preset's own choice
+        args = dataclasses.replace(args, pipeline=pipeline)
     if quick and hasattr(args, "update_timesteps"):
         args = dataclasses.replace(args, update_timesteps=64 * num_envs, num_minibatches=min(args.num_minibatches, 4),
                                    update_epochs=min(args.update_epochs, 2))

@@ -153,9 +153,10 @@ PRESETS: dict[str, Preset] = named({
         "beyond the report: the LunarLander setting on CartPole-v1 with its 500-step episodes",
         Args(env_id="CartPole-v1", max_episode_steps=500, total_timesteps=200_000), **BEYOND),
     "lunarlander-fast": Preset(
-        "beyond the report: 8 envs, GAE, 8 minibatches x 10 epochs, bootstrapped cuts, normalised rewards",
+        "beyond the report: 8 envs, GAE, 8 minibatches x 10 epochs, bootstrapped cuts, normalised rewards, pipelined",
         Args(num_envs=8, max_episode_steps=1000, update_timesteps=2048, update_epochs=10, num_minibatches=8,
-             gae_lambda=0.95, norm_adv=True, bootstrap_truncated=True, max_grad_norm=0.5, norm_reward=True),
+             gae_lambda=0.95, norm_adv=True, bootstrap_truncated=True, max_grad_norm=0.5, norm_reward=True,
+             pipeline=True),
         **BEYOND),
 })
 DEFAULT_PRESET = "lunarlander"
@@ -466,8 +467,11 @@ def update_agent(agent: Agent, optimizer: torch.optim.Optimizer, batch: tuple[to
     batch_size = len(b_obs)
     clipfracs = []
     for epoch in range(args.update_epochs):
-        order = minibatch_rng.permutation(batch_size) if args.num_minibatches > 1 else np.arange(batch_size)
-        for mb in np.array_split(order, args.num_minibatches):
+        # the report's one full-batch step indexes nothing; minibatches index with a torch tensor,
+        # which costs half of what a numpy index array does
+        minibatches = [slice(None)] if args.num_minibatches == 1 else torch.from_numpy(
+            minibatch_rng.permutation(batch_size)).to(b_obs.device).tensor_split(args.num_minibatches)
+        for mb in minibatches:
             new_logprobs, entropy, new_values = agent.policy_and_value(b_obs[mb], b_actions[mb])
             log_ratio = new_logprobs - b_logprobs[mb]
             ratio = log_ratio.exp()
@@ -718,8 +722,8 @@ def run_collector(connection, parent_pid: int, args: Args, run_dir: str, agent: 
         except OSError:
             pass
     finally:
-        if collector is not None:
-            collector.close(interrupted or bool(stop[0]))
+        if collector is not None:  # politely at the end (a video's last episode is written), abruptly on Ctrl-C
+            collector.close(interrupted)
 
 
 class Episodes:

@@ -495,8 +495,11 @@ def update_agent(agent: Agent, optimizer: torch.optim.Optimizer, batch: tuple[to
     batch_size = len(b_obs)
     clipfracs = []
     for epoch in range(args.update_epochs):
-        order = minibatch_rng.permutation(batch_size) if args.num_minibatches > 1 else np.arange(batch_size)
-        for mb in np.array_split(order, args.num_minibatches):
+        # the report's one full-batch step indexes nothing; minibatches index with a torch tensor,
+        # which costs half of what a numpy index array does
+        minibatches = [slice(None)] if args.num_minibatches == 1 else torch.from_numpy(
+            minibatch_rng.permutation(batch_size)).to(b_obs.device).tensor_split(args.num_minibatches)
+        for mb in minibatches:
             new_logprobs, entropy, new_values = agent.policy_and_value(b_obs[mb], b_actions[mb], action_std)
             log_ratio = new_logprobs - b_logprobs[mb]
             ratio = log_ratio.exp()
@@ -759,8 +762,8 @@ def run_collector(connection, parent_pid: int, args: Args, run_dir: str, agent: 
         except OSError:
             pass
     finally:
-        if collector is not None:
-            collector.close(interrupted or bool(stop[0]))
+        if collector is not None:  # politely at the end (a video's last episode is written), abruptly on Ctrl-C
+            collector.close(interrupted)
 
 
 class Episodes:

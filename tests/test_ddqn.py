@@ -183,11 +183,11 @@ def test_total_timesteps_stops_before_total_episodes(ddqn, tmp_path):
 
 CARTPOLE = dict(env_id="CartPole-v1", learning_rate=1e-3, batch_size=16, buffer_size=1000, target_network_frequency=10,
                 train_frequency=4, start_e=1.0, end_e=0.0, epsilon_decay=0.98, total_episodes=500,
-                max_episode_steps=500, gamma=0.99, hidden_size=64, num_envs=1, double_q=True)
+                max_episode_steps=500, gamma=0.99, hidden_size=64, num_envs=1, double_q=True, pipeline=False)
 LUNARLANDER = dict(env_id="LunarLander-v3", learning_rate=1e-4, batch_size=64, buffer_size=2000,
                    target_network_frequency=40, train_frequency=4, start_e=1.0, end_e=0.0, epsilon_decay=0.99,
                    learning_starts=10_000, total_episodes=1000, max_episode_steps=2000, gamma=0.99, hidden_size=64,
-                   num_envs=1, double_q=True)
+                   num_envs=1, double_q=True, pipeline=False)
 REPORT_PRESETS = {
     "cartpole": CARTPOLE,
     "cartpole-buffer-3000": {**CARTPOLE, "buffer_size": 3000},

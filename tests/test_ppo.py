@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
-                     assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
+from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned,
+                     assert_cli_error, assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
                      assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
                      finish_run, hand_built_rollout, interrupt_run, read_events, scalar_tags, shared_memory_entries,
                      start_run, text_tags)
@@ -201,7 +201,7 @@ LUNARLANDER = dict(env_id="LunarLander-v3", update_epochs=30, update_timesteps=9
                    total_timesteps=1_000_000, clip_coef=0.2, gamma=0.99, actor_learning_rate=3e-4,
                    critic_learning_rate=1e-3, num_envs=1, num_minibatches=1, ent_coef=0.01, vf_coef=0.5,
                    hidden_size=64, gae_lambda=None, norm_adv=False, bootstrap_truncated=False, max_grad_norm=None,
-                   anneal_lr=False, target_kl=None, norm_obs=False, norm_reward=False)
+                   anneal_lr=False, target_kl=None, norm_obs=False, norm_reward=False, pipeline=False)
 REPORT_PRESETS = {
     "lunarlander": LUNARLANDER,
     "lunarlander-epochs-5": {**LUNARLANDER, "update_epochs": 5},
@@ -333,7 +333,8 @@ def test_an_env_that_raises_in_the_collector_stops_the_run(ppo, tmp_path, capsys
     summary = ppo.main(args)
     assert summary["failure"] == "the collector process failed: RuntimeError: the simulator broke"
     assert summary["updates"] == 2  # the rollouts it handed over before, 20 steps each
-    assert "the collector process failed: RuntimeError: the simulator broke; stopping the run" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "the collector process failed: RuntimeError: the simulator broke; stopping the run" in err
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
     assert_gone(descendants(os.getpid()))
 

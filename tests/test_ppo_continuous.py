@@ -116,7 +116,7 @@ BIPEDALWALKER = dict(env_id="BipedalWalker-v3", update_epochs=80, update_timeste
                      action_std_decay_freq=250_000, clip_coef=0.2, gamma=0.99, actor_learning_rate=3e-4,
                      critic_learning_rate=1e-3, num_envs=1, num_minibatches=1, ent_coef=0.01, vf_coef=0.5,
                      hidden_size=64, gae_lambda=None, norm_adv=False, bootstrap_truncated=False, max_grad_norm=None,
-                     anneal_lr=False, target_kl=None, norm_obs=False, norm_reward=False, learn_std=False)
+                     anneal_lr=False, target_kl=None, norm_obs=False, norm_reward=False, learn_std=False, pipeline=False)
 REPORT_PRESETS = {
     "bipedalwalker": BIPEDALWALKER,
     "bipedalwalker-epochs-10": {**BIPEDALWALKER, "update_epochs": 10},

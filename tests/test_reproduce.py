@@ -201,16 +201,17 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
     # one seed of another preset at 500 from the start, episode k ending k seconds in: its first
     # full 100-episode window closes at 100 s
     write_returns(str(sweep / "ddqn" / "cartpole-fast" / "seed-1" / "run"), np.full(150, 500.0),
-                  np.arange(1, 151) * 500, episode_seconds=np.arange(1.0, 151.0))
+                  np.arange(1, 151) * 500, episode_seconds=np.arange(1.0, 151.0), sps=6000)
     runs = common.load_sweep(str(tmp_path / "runs"), "hand")
     rows = plot.table(runs, plot.Config(sweeps=["hand"], runs_root=str(tmp_path / "runs")))
     assert rows == [{"script": "ddqn", "preset": "cartpole", "env_id": "CartPole-v1", "seeds": 2,
                      "final_return_mean": round((99.5 + 10) / 2, 1), "final_return_std": round((99.5 - 10) / 2, 1),
-                     "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5,
+                     "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5, "sps": "",
                      "solved_at": 475.0, "seeds_solved": 0, "seconds_to_solve": ""},
                     {"script": "ddqn", "preset": "cartpole-fast", "env_id": "CartPole-v1", "seeds": 1,
                      "final_return_mean": 500.0, "final_return_std": 0.0, "steps": 75000, "episodes": 150,
-                     "wall_seconds": 12.5, "solved_at": 475.0, "seeds_solved": 1, "seconds_to_solve": 100.0}]
+                     "wall_seconds": 12.5, "sps": 6000, "solved_at": 475.0, "seeds_solved": 1,
+                     "seconds_to_solve": 100.0}]
     assert [plot.solved_text(row) for row in rows] == ["475: never (0/2 seeds)", "475: 100 s (1/1 seeds)"]
 
 
