@@ -557,14 +557,16 @@ class Collector:
             dones = terminations | truncations
             rollout.actions[step] = actions
             rollout.raw_rewards[step] = rewards
-            rollout.rewards[step] = rewards if self.reward_scaler is None else self.reward_scaler.scale(rewards, real, dones)
+            rollout.rewards[step] = (rewards if self.reward_scaler is None
+                                     else self.reward_scaler.scale(rewards, real, dones))
             rollout.terminations[step] = terminations
             rollout.truncations[step] = truncations
             self.autoreset = dones
             self.obs = self.observe(raw_obs)
         rollout.last_values[:] = self.policy.value(self.obs)
         if self.obs_rms is not None:
-            rollout.obs_mean[:], rollout.obs_var[:], rollout.obs_count[0] = self.obs_rms.mean, self.obs_rms.var, self.obs_rms.count
+            rollout.obs_mean[:], rollout.obs_var[:] = self.obs_rms.mean, self.obs_rms.var
+            rollout.obs_count[0] = self.obs_rms.count
         rollout.phase_seconds[:] = self.timer.seconds["env"], self.timer.seconds["act"]
         self.timer.seconds = dict.fromkeys(self.timer.seconds, 0.0)
         rollout.policy_version[0] = policy_version
@@ -953,7 +955,8 @@ def main(args: Args) -> dict:
             timer.add("env", rollout.phase_seconds[0])
             timer.add("act", rollout.phase_seconds[1])
             if obs_rms is not None:
-                obs_rms.mean, obs_rms.var, obs_rms.count = rollout.obs_mean.copy(), rollout.obs_var.copy(), float(rollout.obs_count[0])
+                obs_rms.mean, obs_rms.var = rollout.obs_mean.copy(), rollout.obs_var.copy()
+                obs_rms.count = float(rollout.obs_count[0])
 
             # --- returns, advantages and the update: K epochs of the clipped loss
             with timer("update"):

@@ -339,7 +339,8 @@ class Rollout:
     def zeros(cls, num_steps: int, num_envs: int, obs_dim: int, action_dim: int, alloc=np.zeros) -> Rollout:
         """Zeroed storage; `alloc` is np.zeros, or `shared_zeros` for a rollout that crosses processes."""
         shape = (num_steps, num_envs)
-        return cls(obs=alloc((*shape, obs_dim), dtype=np.float32), actions=alloc((*shape, action_dim), dtype=np.float32),
+        return cls(obs=alloc((*shape, obs_dim), dtype=np.float32),
+                   actions=alloc((*shape, action_dim), dtype=np.float32),
                    logprobs=alloc(shape, dtype=np.float32), values=alloc(shape, dtype=np.float32),
                    rewards=alloc(shape, dtype=np.float64), raw_rewards=alloc(shape, dtype=np.float64),
                    terminations=alloc(shape, dtype=bool), truncations=alloc(shape, dtype=bool),
@@ -592,7 +593,8 @@ class Collector:
             dones = terminations | truncations
             rollout.actions[step] = actions
             rollout.raw_rewards[step] = rewards
-            rollout.rewards[step] = rewards if self.reward_scaler is None else self.reward_scaler.scale(rewards, real, dones)
+            rollout.rewards[step] = (rewards if self.reward_scaler is None
+                                     else self.reward_scaler.scale(rewards, real, dones))
             rollout.terminations[step] = terminations
             rollout.truncations[step] = truncations
             self.autoreset = dones
@@ -601,7 +603,8 @@ class Collector:
         rollout.action_std[0] = action_std
         rollout.last_values[:] = self.policy.value(self.obs)
         if self.obs_rms is not None:
-            rollout.obs_mean[:], rollout.obs_var[:], rollout.obs_count[0] = self.obs_rms.mean, self.obs_rms.var, self.obs_rms.count
+            rollout.obs_mean[:], rollout.obs_var[:] = self.obs_rms.mean, self.obs_rms.var
+            rollout.obs_count[0] = self.obs_rms.count
         rollout.phase_seconds[:] = self.timer.seconds["env"], self.timer.seconds["act"]
         self.timer.seconds = dict.fromkeys(self.timer.seconds, 0.0)
         rollout.policy_version[0] = policy_version
@@ -997,7 +1000,8 @@ def main(args: Args) -> dict:
             timer.add("env", rollout.phase_seconds[0])
             timer.add("act", rollout.phase_seconds[1])
             if obs_rms is not None:
-                obs_rms.mean, obs_rms.var, obs_rms.count = rollout.obs_mean.copy(), rollout.obs_var.copy(), float(rollout.obs_count[0])
+                obs_rms.mean, obs_rms.var = rollout.obs_mean.copy(), rollout.obs_var.copy()
+                obs_rms.count = float(rollout.obs_count[0])
 
             # --- returns, advantages and the update: K epochs of the clipped loss
             with timer("update"):
