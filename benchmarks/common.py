@@ -38,6 +38,20 @@ def parse_case(entry: str) -> tuple[str, str]:
     return script, preset
 
 
+def check_cases(prog: str, cases: list[str]) -> list[tuple[str, str]]:
+    """The (script, preset) pairs of 'script:preset' cases; bad input stops `prog` with one line."""
+    pairs = []
+    for entry in cases:
+        try:
+            name, preset = parse_case(entry)
+        except ValueError as error:
+            fail(prog, str(error))
+        if preset not in load_script(name).PRESETS:
+            fail(prog, f"{name}.py has no preset '{preset}'")
+        pairs.append((name, preset))
+    return pairs
+
+
 def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) -> ModuleType:
     """Import cleanrl_style/<name>.py (the scripts are files, not a package); `fresh` gives a
     module object of its own that a benchmark may patch, and is implied by another directory."""

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 import tyro
 
-from common import fail, load_script, parse_case, read_events
+from common import check_cases, load_script, read_events
 
 CASES = [
     "ddqn:cartpole", "ddqn:cartpole-fast", "ddqn:lunarlander-fast",
@@ -240,18 +240,11 @@ def main(config: Config) -> list[dict]:
     min_steps = 200 if config.quick else config.min_steps
     ceiling_steps = 500 if config.quick else config.ceiling_steps
     floor_iterations = 50 if config.quick else config.floor_iterations
-    for case in cases:
-        try:
-            name, preset = parse_case(case)
-        except ValueError as error:
-            fail("throughput.py", str(error))
-        if preset not in load_script(name).PRESETS:
-            fail("throughput.py", f"{name}.py has no preset '{preset}'")
+    pairs = check_cases("throughput.py", cases)
 
     rows, floors = [], []
     runs_dir = tempfile.mkdtemp(prefix="throughput-runs-")
-    for case in cases:
-        name, preset = parse_case(case)
+    for case, (name, preset) in zip(cases, pairs):
         script = load_script(name)
         for mode in config.vector_modes:
             for n in num_envs:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import tyro
 
-from common import fail, load_script, parse_case
+from common import check_cases, load_script
 
 CASES = ["ddqn:cartpole", "ddqn:cartpole-fast", "ppo:lunarlander", "ppo:lunarlander-fast",
          "ppo_continuous:bipedalwalker-fast"]
@@ -148,16 +148,8 @@ def measure(case: Case, repeats: int, with_compile: bool) -> dict:
 def main(config: Config) -> list[dict]:
     torch.set_num_threads(1)
     cases = CASES[:2] + CASES[3:4] if config.quick and config.cases == CASES else config.cases
-    for entry in cases:
-        try:
-            name, preset = parse_case(entry)
-        except ValueError as error:
-            fail("update_cost.py", str(error))
-        if preset not in load_script(name).PRESETS:
-            fail("update_cost.py", f"{name}.py has no preset '{preset}'")
     rows = []
-    for entry in cases:
-        name, preset = parse_case(entry)
+    for entry, (name, preset) in zip(cases, check_cases("update_cost.py", cases)):
         torch.manual_seed(0)
         case = ddqn_case(preset, config.quick) if name == "ddqn" else ppo_case(name, preset, config.quick)
         row = {"case": entry, **measure(case, 2 if config.quick else config.repeats,

@@ -405,6 +405,17 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+def epsilon_greedy(acting_q_network: NumpyQNetwork, obs: np.ndarray, epsilon: float,
+                   explore_rng: np.random.Generator, action_space: gym.Space) -> np.ndarray:
+    """Each env explores on its own draw: a random action with probability epsilon, else the
+    greedy one. The network runs only if some env acts greedily, the space samples only if one explores."""
+    explore = explore_rng.random(len(obs)) < epsilon
+    if explore.all():
+        return action_space.sample()
+    actions = acting_q_network(obs).argmax(axis=1)
+    return np.where(explore, action_space.sample(), actions) if explore.any() else actions
+
+
 def allowed_gradient_steps(global_step: int, learning_from: int, train_frequency: int) -> int:
     """Gradient steps due by `global_step`: one per multiple of f after `learning_from`, the step
     count before the first vector step at which learning could start (-1: not yet). The serial
@@ -537,13 +548,7 @@ def run_actor(connection, parent_pid: int, args: Args, run_dir: str, q_network: 
                 break
             state.take_weights(q_network, staging)
             with timer("act"):
-                explore = explore_rng.random(args.num_envs) < epsilon
-                if explore.all():
-                    actions = envs.action_space.sample()
-                else:
-                    actions = acting_q_network(obs).argmax(axis=1)
-                    if explore.any():
-                        actions = np.where(explore, envs.action_space.sample(), actions)
+                actions = epsilon_greedy(acting_q_network, obs, epsilon, explore_rng, envs.action_space)
             with timer("env"):
                 next_obs, rewards, terminations, truncations, _ = envs.step(actions)
             real = ~autoreset
@@ -672,16 +677,13 @@ class Episodes:
         self.running_returns += np.where(real, rewards, 0.0)
         self.running_lengths += real
 
-    def end(self, dones: np.ndarray, global_step: int, limit: int) -> list[int]:
-        """Count and log the episodes that `dones` ends, at most `limit` of them (the episode
-        budget); return the envs whose episodes were counted."""
-        counted = np.flatnonzero(dones)[:limit]
-        for i in counted:
+    def end(self, dones: np.ndarray, global_step: int, limit: int) -> None:
+        """Count and log the episodes that `dones` ends, at most `limit` of them (the episode budget)."""
+        for i in np.flatnonzero(dones)[:limit]:
             self.record(float(self.running_returns[i]), int(self.running_lengths[i]), global_step,
                         time.perf_counter())
         self.running_returns[dones] = 0.0
         self.running_lengths[dones] = 0
-        return list(counted)
 
     def record(self, ret: float, length: int, global_step: int, ended_at: float) -> None:
         """One finished episode, ended at `ended_at` (a time.perf_counter() value)."""
@@ -875,53 +877,47 @@ def main(args: Args) -> dict:
         if args.pipeline:
             learn_beside_actor(actor, args, q_network, target_network, optimizer, rb, device, episodes, timer,
                                progress, writer, start_time, counts)
-        while (not args.pipeline and len(episodes.returns) < args.total_episodes
-               and global_step < args.total_timesteps):
-            # --- act: epsilon-greedy, each env exploring on its own draw
-            with timer("act"):
-                explore = explore_rng.random(args.num_envs) < epsilon
-                if explore.all():
-                    actions = envs.action_space.sample()
-                else:
-                    actions = acting_q_network(obs).argmax(axis=1)
-                    if explore.any():
-                        actions = np.where(explore, envs.action_space.sample(), actions)
-            with timer("env"):
-                next_obs, rewards, terminations, truncations, _ = envs.step(actions)
+        else:
+            while len(episodes.returns) < args.total_episodes and global_step < args.total_timesteps:
+                # --- act: epsilon-greedy, each env exploring on its own draw
+                with timer("act"):
+                    actions = epsilon_greedy(acting_q_network, obs, epsilon, explore_rng, envs.action_space)
+                with timer("env"):
+                    next_obs, rewards, terminations, truncations, _ = envs.step(actions)
 
-            # --- store: an autoreset step is no transition, so only the real ones are stored and counted
-            real = ~autoreset
-            rb.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
-            step_before, global_step = global_step, global_step + int(real.sum())
-            episodes.add(rewards, real)
-            dones = terminations | truncations
-            if dones.any():
-                episodes.end(dones, global_step, limit=args.total_episodes - len(episodes.returns))
-                epsilon = epsilon_at(len(episodes.returns), args.start_e, args.end_e, args.epsilon_decay)
-                writer.add_scalar("charts/epsilon", epsilon, global_step)
-                sps = int(global_step / (time.perf_counter() - start_time))
-                progress.update(len(episodes.returns), global_step, episodes.recent_mean(), sps)
-            autoreset = dones
-            obs = next_obs
+                # --- store: an autoreset step is no transition, so only the real ones are stored and counted
+                real = ~autoreset
+                rb.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
+                step_before, global_step = global_step, global_step + int(real.sum())
+                episodes.add(rewards, real)
+                dones = terminations | truncations
+                if dones.any():
+                    episodes.end(dones, global_step, limit=args.total_episodes - len(episodes.returns))
+                    epsilon = epsilon_at(len(episodes.returns), args.start_e, args.end_e, args.epsilon_decay)
+                    writer.add_scalar("charts/epsilon", epsilon, global_step)
+                    sps = int(global_step / (time.perf_counter() - start_time))
+                    progress.update(len(episodes.returns), global_step, episodes.recent_mean(), sps)
+                autoreset = dones
+                obs = next_obs
 
-            # --- learn: a gradient step every f env steps, the target synced every C
-            with timer("update"):
-                if global_step >= args.learning_starts and rb.size >= args.batch_size:
-                    for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
-                        batch = tuple(t.to(device) for t in rb.sample(args.batch_size))
-                        loss, q_taken = gradient_step(q_network, target_network, optimizer, batch, args.gamma,
-                                                      args.double_q)
-                        gradient_steps += 1
-                        if device.type != "cpu":
-                            acting_q_network.sync()
-                        if gradient_steps % 100 == 0:
-                            writer.add_scalar("losses/td_loss", loss.item(), global_step)
-                            writer.add_scalar("losses/q_values", q_taken.item(), global_step)
-                if steps_crossed(step_before, global_step, args.target_network_frequency):
-                    target_network.load_state_dict(q_network.state_dict())
-            if steps_crossed(step_before, global_step, 1000):
-                writer.add_scalar("charts/SPS", int(global_step / (time.perf_counter() - start_time)), global_step)
-                timer.log(writer, global_step)
+                # --- learn: a gradient step every f env steps, the target synced every C
+                with timer("update"):
+                    if global_step >= args.learning_starts and rb.size >= args.batch_size:
+                        for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
+                            batch = tuple(t.to(device) for t in rb.sample(args.batch_size))
+                            loss, q_taken = gradient_step(q_network, target_network, optimizer, batch, args.gamma,
+                                                          args.double_q)
+                            gradient_steps += 1
+                            if device.type != "cpu":
+                                acting_q_network.sync()
+                            if gradient_steps % 100 == 0:
+                                writer.add_scalar("losses/td_loss", loss.item(), global_step)
+                                writer.add_scalar("losses/q_values", q_taken.item(), global_step)
+                    if steps_crossed(step_before, global_step, args.target_network_frequency):
+                        target_network.load_state_dict(q_network.state_dict())
+                if steps_crossed(step_before, global_step, 1000):
+                    writer.add_scalar("charts/SPS", int(global_step / (time.perf_counter() - start_time)), global_step)
+                    timer.log(writer, global_step)
     except KeyboardInterrupt:
         interrupted = True
         global_step = actor.state["global_step"] if args.pipeline else global_step

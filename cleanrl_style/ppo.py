@@ -468,7 +468,7 @@ def update_agent(agent: Agent, optimizer: torch.optim.Optimizer, batch: tuple[to
     clipfracs = []
     for epoch in range(args.update_epochs):
         # the report's one full-batch step indexes nothing; minibatches index with a torch tensor,
-        # which costs half of what a numpy index array does
+        # which torch need not convert as it does a numpy index array
         minibatches = [slice(None)] if args.num_minibatches == 1 else torch.from_numpy(
             minibatch_rng.permutation(batch_size)).to(b_obs.device).tensor_split(args.num_minibatches)
         for mb in minibatches:
@@ -650,6 +650,12 @@ class Pipeline:
             raise self.died() from None
 
     def died(self) -> CollectorFailed:
+        """How the collector ended: an error it reported before it exited, or its exit code."""
+        try:
+            if self.connection.poll() and (message := self.connection.recv())[0] == "error":
+                return CollectorFailed(f"the collector process failed: {message[1]}")
+        except (EOFError, OSError):
+            pass
         self.process.join(5)
         return CollectorFailed(f"the collector process died (exit code {self.process.exitcode})")
 

@@ -216,6 +216,35 @@ def finish_run(process: subprocess.Popen, seen: list[str], runs_dir):
     return process.returncode, "".join(seen) + out, err, os.path.join(runs_dir, str(run_name))
 
 
+def assert_a_killed_worker_stops_the_run(name: str, argv: list[str], runs_dir, worker: str) -> None:
+    """SIGKILL a --pipeline run's second process (`worker`: "collector" or "actor") once the run
+    prints progress: the learner stops with one line and exit status 1, the log and the model
+    kept, the run not marked finished, and no process or shared-memory entry left."""
+    before = shared_memory_entries()
+    process, seen = start_run(name, [*argv, "--pipeline", "--save-model"], runs_dir)
+    (pid,) = descendants(process.pid)
+    os.kill(pid, signal.SIGKILL)
+    returncode, _, err, run_dir = finish_run(process, seen, runs_dir)
+    assert returncode == 1 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith(f"the {worker} process died (exit code -9); stopping the run")
+    assert glob.glob(os.path.join(run_dir, "*.cleanrl_model"))
+    assert "charts/episodic_return" in scalar_tags(run_dir)
+    assert not os.path.exists(os.path.join(run_dir, "completed.json"))
+    assert_gone({pid})
+    assert shared_memory_entries() <= before
+
+
+def assert_a_killed_learner_takes_its_workers(name: str, argv: list[str], runs_dir, workers: int) -> None:
+    """SIGKILL a --pipeline run's learner: its `workers` processes (the second process and its env
+    processes) are gone within 2 seconds."""
+    process, _ = start_run(name, [*argv, "--pipeline"], runs_dir)
+    pids = descendants(process.pid)
+    assert len(pids) == workers
+    process.kill()
+    process.wait()
+    assert_gone(pids, within=2.0)
+
+
 def interrupt_run(name: str, argv: list[str], runs_dir):
     """Start a script, send SIGINT (Ctrl-C) once it prints its first progress line, and return
     (exit status, stdout, stderr, run folder). Every process it started must be gone by then."""

@@ -5,16 +5,16 @@ import dataclasses
 import json
 import os
 import re
-import signal
 
 import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned,
-                     assert_cli_error, assert_gone, assert_marked_completed, assert_presets_are_valid,
-                     assert_seed_determines_run, assert_time_shares, descendants, finish_run, interrupt_run,
-                     read_events, run_from_shell, scalar_tags, shared_memory_entries, start_run, text_tags)
+from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_a_killed_learner_takes_its_workers,
+                     assert_a_killed_worker_stops_the_run, assert_bars_below_every_measured_seed,
+                     assert_cartpole_learned, assert_cli_error, assert_gone, assert_marked_completed,
+                     assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
+                     interrupt_run, read_events, run_from_shell, scalar_tags, shared_memory_entries, text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -360,7 +360,10 @@ def test_pipelined_run_holds_the_replay_ratio_and_logs_every_tag(ddqn, tmp_path)
     # each wait when they run ahead, so every log stays within 5% of it
     ratios = np.array([event.value for event in events.Scalars("charts/replay_ratio")])
     assert len(ratios) >= 10 and np.all(np.abs(ratios / 4.0 - 1) <= 0.05), ratios
-    assert all(event.value >= 0 for event in events.Scalars("charts/policy_lag"))
+    # the actor takes the weights at every vector step; between two, the learner can take at most
+    # the gradient steps it may run ahead (2 here) and those one vector step makes due (1), so a
+    # lag far above 3 means the weights stopped reaching the actor
+    assert max(event.value for event in events.Scalars("charts/policy_lag")) <= 6
     by_episode = [event.step for event in events.Scalars("charts/episodic_return_by_episode")]
     assert by_episode == list(range(1, summary["episodes"] + 1))
     assert_time_shares(summary["run_dir"], overlapping=True)
@@ -392,27 +395,13 @@ def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
 
 
 def test_a_killed_actor_stops_the_learner_with_one_line(tmp_path):
-    before = shared_memory_entries()
-    process, seen = start_run("ddqn", ["cartpole-fast", "--pipeline", "--save-model"], tmp_path)
-    (actor,) = descendants(process.pid)
-    os.kill(actor, signal.SIGKILL)
-    returncode, out, err, run_dir = finish_run(process, seen, tmp_path)
-    assert returncode == 1 and "Traceback" not in err, err
-    assert err.strip().splitlines()[-1].startswith("the actor process died (exit code -9); stopping the run")
-    assert os.path.exists(os.path.join(run_dir, "ddqn-cartpole-fast.cleanrl_model"))
-    assert not os.path.exists(os.path.join(run_dir, "completed.json"))
-    assert_gone({actor})
-    assert shared_memory_entries() <= before
+    assert_a_killed_worker_stops_the_run("ddqn", ["cartpole-fast"], tmp_path, "actor")
 
 
 def test_a_killed_learner_takes_its_actor_with_it(tmp_path):
-    process, _ = start_run("ddqn", ["cartpole-fast", "--pipeline", "--num-envs", "2", "--vector-mode", "async"],
-                           tmp_path)
-    workers = descendants(process.pid)  # the actor and its two env processes
-    assert len(workers) == 3
-    process.kill()
-    process.wait()
-    assert_gone(workers, within=2.0)
+    # the actor and its two env processes
+    assert_a_killed_learner_takes_its_workers("ddqn", ["cartpole-fast", "--num-envs", "2", "--vector-mode", "async"],
+                                             tmp_path, workers=3)
 
 
 # --- learning -----------------------------------------------------------------------------------

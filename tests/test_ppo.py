@@ -3,17 +3,17 @@ rollout on a hand-countable environment, the CLI, the TensorBoard file and one l
 
 import dataclasses
 import os
-import signal
 
 import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_bars_below_every_measured_seed, assert_cartpole_learned,
-                     assert_cli_error, assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
-                     assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
-                     finish_run, hand_built_rollout, interrupt_run, read_events, scalar_tags, shared_memory_entries,
-                     start_run, text_tags)
+from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_a_killed_learner_takes_its_workers,
+                     assert_a_killed_worker_stops_the_run, assert_bars_below_every_measured_seed,
+                     assert_cartpole_learned, assert_cli_error, assert_gone, assert_marked_completed,
+                     assert_pipeline_hands_over_serial_rollouts, assert_presets_are_valid, assert_seed_determines_run,
+                     assert_time_shares, descendants, hand_built_rollout, interrupt_run, read_events, scalar_tags,
+                     shared_memory_entries, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -351,29 +351,14 @@ def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path, vector_mode):
 
 
 def test_a_killed_collector_stops_the_learner_with_one_line(tmp_path):
-    before = shared_memory_entries()
-    process, seen = start_run("ppo", ["cartpole", "--pipeline", "--save-model"], tmp_path)
-    (collector,) = descendants(process.pid)
-    os.kill(collector, signal.SIGKILL)
-    returncode, out, err, run_dir = finish_run(process, seen, tmp_path)
-    assert returncode == 1 and "Traceback" not in err, err
-    assert err.strip().splitlines()[-1].startswith("the collector process died (exit code -9); stopping the run")
-    assert os.path.exists(os.path.join(run_dir, "ppo-cartpole.cleanrl_model"))
-    assert "charts/episodic_return" in scalar_tags(run_dir)
-    assert not os.path.exists(os.path.join(run_dir, "completed.json"))
-    assert_gone({collector})
-    assert shared_memory_entries() <= before
+    assert_a_killed_worker_stops_the_run("ppo", ["cartpole"], tmp_path, "collector")
 
 
-@pytest.mark.parametrize("vector_mode", ["sync", "async"])
-def test_a_killed_learner_takes_its_collector_with_it(tmp_path, vector_mode):
-    process, _ = start_run("ppo", ["cartpole", "--pipeline", "--num-envs", "2", "--vector-mode", vector_mode],
-                           tmp_path)
-    workers = descendants(process.pid)  # the collector, and with async its env processes
-    assert len(workers) == (1 if vector_mode == "sync" else 3)
-    process.kill()
-    process.wait()
-    assert_gone(workers, within=2.0)
+@pytest.mark.parametrize("vector_mode, workers", [("sync", 1), ("async", 3)])
+def test_a_killed_learner_takes_its_collector_with_it(tmp_path, vector_mode, workers):
+    # the collector, and with async its two env processes
+    assert_a_killed_learner_takes_its_workers("ppo", ["cartpole", "--num-envs", "2", "--vector-mode", vector_mode],
+                                             tmp_path, workers)
 
 
 # --- learning -----------------------------------------------------------------------------------
