@@ -20,7 +20,9 @@ from __future__ import annotations
 import copy
 import ctypes
 import dataclasses
+import glob
 import json
+import math
 import mmap
 import multiprocessing
 import os
@@ -63,6 +65,14 @@ class Args:
     """save the Q network into the run folder at the end (also when interrupted)"""
     eval_episodes: int = 0
     """after training, run this many greedy episodes and log their mean and std"""
+    eval_stochastic: bool = False
+    """evaluate epsilon-greedy at --end-e instead of greedily (SB3's non-deterministic DQN prediction)"""
+    load_model: str | None = None
+    """evaluate this saved model (--save-model's file) for --eval-episodes episodes (10 if 0), without training"""
+    checkpoint_frequency: int = 100_000
+    """environment steps between checkpoints into the run folder, plus one at the end (0: none; not with --pipeline)"""
+    resume: str | None = None
+    """continue the run in this run folder from its checkpoint; other flags must match it, except the budgets"""
 
     env_id: str = "CartPole-v1"
     """the Gymnasium environment id (discrete actions)"""
@@ -181,6 +191,7 @@ PRESETS: dict[str, Preset] = named({
         dataclasses.replace(LUNARLANDER, double_q=False), **BEYOND),
 })
 DEFAULT_PRESET = "cartpole"
+SCRIPT = "ddqn.py"
 
 
 def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool, run_dir: str):
@@ -282,6 +293,8 @@ class ReplayBuffer:
     """A ring buffer of transitions in preallocated numpy arrays; the oldest is overwritten first.
     `alloc` is np.zeros, or `shared_zeros` for a memory that an actor process fills."""
 
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations")
+
     def __init__(self, capacity: int, obs_dim: int, seed: int, alloc=np.zeros):
         self.capacity = capacity
         self.obs = alloc((capacity, obs_dim), dtype=np.float32)
@@ -305,6 +318,17 @@ class ReplayBuffer:
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
+    def state(self) -> dict:
+        """The stored transitions (the filled slots only), the write position and the sampling stream."""
+        arrays = {name: torch.from_numpy(getattr(self, name)[:self.size].copy()) for name in self.FIELDS}
+        return {**arrays, "pos": self.pos, "size": self.size, "rng": self.rng.bit_generator.state}
+
+    def restore(self, state: dict) -> None:
+        self.pos, self.size = state["pos"], state["size"]
+        for name in self.FIELDS:
+            getattr(self, name)[:self.size] = state[name].numpy()
+        self.rng.bit_generator.state = state["rng"]
+
     def sample(self, batch_size: int, skip_next: int = 0) -> tuple[torch.Tensor, ...]:
         """Uniformly, with replacement, as torch tensors sharing the sampled arrays' memory. With
         `skip_next`, a full buffer leaves out the slots that the next `skip_next` transitions
@@ -314,10 +338,7 @@ class ReplayBuffer:
             idx = (self.pos + skip_next + offsets) % self.capacity
         else:
             idx = self.rng.integers(0, self.size, size=batch_size)
-        return tuple(
-            torch.from_numpy(array[idx])
-            for array in (self.obs, self.actions, self.rewards, self.next_obs, self.terminations)
-        )
+        return tuple(torch.from_numpy(getattr(self, name)[idx]) for name in self.FIELDS)
 
 
 def epsilon_at(episodes_done: int, start_e: float, end_e: float, decay: float) -> float:
@@ -638,6 +659,7 @@ def learn_beside_actor(actor: Actor, args: Args, q_network: QNetwork, target_net
             timer.add("act", state.phase_seconds[1] - act_seconds)
             env_seconds, act_seconds = float(state.phase_seconds[0]), float(state.phase_seconds[1])
             writer.add_scalar("charts/SPS", int(global_step / (time.perf_counter() - start_time)), global_step)
+            counts["sps_logged_at"] = global_step
             writer.add_scalar("charts/policy_lag", counts["gradient_steps"] - state["acting_version"], global_step)
             if state["learning_from"] >= 0 and global_step > state["learning_from"]:
                 writer.add_scalar("charts/replay_ratio", counts["gradient_steps"] * args.batch_size
@@ -697,6 +719,14 @@ class Episodes:
 
     def recent_mean(self, empty: float = float("nan")) -> float:
         return float(np.mean(self.recent)) if self.recent else empty
+
+    def state(self) -> dict:
+        return {"returns": self.returns, "steps": self.steps, "seconds": self.seconds}
+
+    def restore(self, state: dict) -> None:
+        """The finished episodes of a checkpoint; the episodes that were running are dropped."""
+        self.returns, self.steps, self.seconds = list(state["returns"]), list(state["steps"]), list(state["seconds"])
+        self.recent.extend(self.returns[-self.recent.maxlen:])
 
 
 class PhaseTimer:
@@ -762,10 +792,21 @@ class Progress:
             self.bar.close()
 
 
-def evaluate(q_network: QNetwork, args: Args, device: torch.device, writer: SummaryWriter) -> list[float]:
-    """Returns of `args.eval_episodes` greedy (argmax) episodes on a fresh env seeded apart from
-    training, logged as eval/episodic_return and printed."""
-    env = gym.make(args.env_id, max_episode_steps=args.max_episode_steps)
+def make_eval_env(args: Args, run_dir: str) -> gym.Env:
+    """One env for evaluation; with --capture-video every episode is filmed into run_dir/videos-eval."""
+    if not args.capture_video:
+        return gym.make(args.env_id, max_episode_steps=args.max_episode_steps)
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    env = gym.make(args.env_id, max_episode_steps=args.max_episode_steps, render_mode="rgb_array")
+    return gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos-eval"), episode_trigger=lambda _: True)
+
+
+def evaluate(q_network: QNetwork, args: Args, device: torch.device, writer: SummaryWriter, run_dir: str) -> list[float]:
+    """Returns of `args.eval_episodes` episodes on a fresh env seeded apart from training: greedy
+    (argmax), or with --eval-stochastic epsilon-greedy at --end-e; logged as eval/episodic_return."""
+    env = make_eval_env(args, run_dir)
+    explore_rng = np.random.default_rng(args.seed + 100_000)
+    epsilon = args.end_e if args.eval_stochastic else 0.0
     returns = []
     obs, _ = env.reset(seed=args.seed + 100_000)
     while len(returns) < args.eval_episodes:
@@ -773,6 +814,8 @@ def evaluate(q_network: QNetwork, args: Args, device: torch.device, writer: Summ
         while not done:
             with torch.inference_mode():
                 action = q_network(torch.as_tensor(obs, device=device).unsqueeze(0)).argmax(1).item()
+            if epsilon and explore_rng.random() < epsilon:
+                action = int(explore_rng.integers(env.action_space.n))
             obs, reward, terminated, truncated, _ = env.step(action)
             episode_return += float(reward)
             done = terminated or truncated
@@ -780,8 +823,52 @@ def evaluate(q_network: QNetwork, args: Args, device: torch.device, writer: Summ
         returns.append(episode_return)
         obs, _ = env.reset()
     env.close()
-    print(f"eval: mean return {np.mean(returns):.1f} +/- {np.std(returns):.1f} over {len(returns)} greedy episodes")
+    kind = f"epsilon-greedy ({epsilon})" if args.eval_stochastic else "greedy"
+    print(f"eval: mean return {np.mean(returns):.1f} +/- {np.std(returns):.1f} over {len(returns)} {kind} episodes")
     return returns
+
+
+def save_model(path: str, q_network: QNetwork, args: Args) -> None:
+    """The Q network's weights with what `load_model` checks: the script, the env, the width."""
+    torch.save({"script": SCRIPT, "env_id": args.env_id, "hidden_size": args.hidden_size,
+                "q_network": q_network.state_dict()}, path)
+
+
+def load_model(args: Args, obs_dim: int, n_actions: int) -> QNetwork:
+    """The Q network of the --load-model file; CheckpointError where the file is another script's
+    or another env's, or its weights do not fit."""
+    path = args.load_model
+    saved = read_file(path)
+    if not isinstance(saved, dict) or saved.get("script") != SCRIPT or "q_network" not in saved:
+        raise CheckpointError(f"--load-model {path}: not a model saved by {SCRIPT} --save-model")
+    if saved["env_id"] != args.env_id:
+        raise CheckpointError(f"--load-model {path}: trained on {saved['env_id']}, not {args.env_id} "
+                              f"(pass its preset or --env-id {saved['env_id']})")
+    q_network = QNetwork(obs_dim, n_actions, int(saved["hidden_size"]))
+    try:
+        q_network.load_state_dict(saved["q_network"])
+    except RuntimeError as error:
+        raise CheckpointError(f"--load-model {path}: its weights do not fit the network "
+                              f"({str(error).splitlines()[-1].strip()})") from None
+    return q_network
+
+
+def evaluate_saved_model(args: Args) -> dict:
+    """--load-model: no training; evaluate the saved network, write eval.json into a run folder of
+    its own, and return what it holds."""
+    observation_space, action_space = check_env(args.env_id)
+    q_network = load_model(args, int(np.prod(observation_space.shape)), int(action_space.n))
+    args = dataclasses.replace(args, eval_episodes=args.eval_episodes or 10)
+    run_dir = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}-eval__{args.seed}__{int(time.time())}")
+    writer = SummaryWriter(run_dir)
+    returns = evaluate(q_network, args, torch.device("cpu"), writer, run_dir)
+    writer.close()
+    result = {"run_dir": run_dir, "model": os.path.abspath(args.load_model), "env_id": args.env_id,
+              "deterministic": not args.eval_stochastic, "returns": returns, "mean": float(np.mean(returns)),
+              "std": float(np.std(returns))}
+    with open(os.path.join(run_dir, "eval.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    return result
 
 
 def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
@@ -821,18 +908,162 @@ def mark_completed(run_dir: str, summary: dict) -> None:
     os.replace(partial, os.path.join(run_dir, "completed.json"))
 
 
+CHECKPOINT = "checkpoint.pt"
+# the flags a resumed run may change: its budgets, its outputs, its threads
+RESUMABLE = ("total_timesteps", "total_episodes", "checkpoint_frequency", "eval_episodes", "eval_stochastic",
+             "save_model", "capture_video", "torch_threads", "runs_dir", "resume")
+BY_EPISODE = ("charts/episodic_return_by_episode",)  # tags whose step is the episode's number
+
+
+class CheckpointError(ValueError):
+    """A checkpoint or saved model that cannot be read or does not fit the run; the message says why."""
+
+
+class Diverged(RuntimeError):
+    """A loss or a weight that is no longer finite; the message names the step and the last good checkpoint."""
+
+
+def read_file(path: str) -> dict:
+    """A checkpoint or a saved model, loaded without running code from the file: tensors and plain
+    values only (`weights_only`), so a tampered file is refused."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path} does not exist") from None
+    except Exception as error:  # truncated, corrupt, or holding objects other than tensors and plain values
+        lines = str(error).strip().splitlines()
+        raise CheckpointError(f"{path} cannot be read ({lines[0] if lines else type(error).__name__})") from None
+
+
+def write_checkpoint(run_dir: str, state: dict) -> str:
+    """`state` into run_dir/checkpoint.pt atomically (written beside it, then renamed over it); the
+    checkpoint before is kept as checkpoint.pt.previous, for one that a crash leaves unreadable."""
+    path = os.path.join(run_dir, CHECKPOINT)
+    torch.save(state, path + ".partial")
+    if os.path.exists(path):
+        os.replace(path, path + ".previous")
+    os.replace(path + ".partial", path)
+    return path
+
+
+def read_checkpoint(run_dir: str) -> tuple[dict, str]:
+    """The run folder's newest readable checkpoint and its path; an unreadable one is reported in
+    one line on stderr and the one before it taken."""
+    if not os.path.isdir(run_dir):
+        raise CheckpointError(f"--resume {run_dir}: no such run folder")
+    path = os.path.join(run_dir, CHECKPOINT)
+    candidates = [p for p in (path, path + ".previous") if os.path.exists(p)]
+    if not candidates:
+        raise CheckpointError(f"--resume {run_dir}: the run folder has no {CHECKPOINT} (see --checkpoint-frequency)")
+    for candidate in candidates:
+        try:
+            state = read_file(candidate)
+        except CheckpointError as error:
+            if candidate == candidates[-1]:
+                raise CheckpointError(f"{error}, and there is no checkpoint before it") from None
+            print(f"{SCRIPT}: {error}; using the checkpoint before it", file=sys.stderr)
+            continue
+        if not isinstance(state, dict) or state.get("script") != SCRIPT:
+            raise CheckpointError(f"{candidate} is not a checkpoint of {SCRIPT}")
+        return state, candidate
+
+
+def resumed_args(args: Args, saved: dict) -> Args:
+    """`args` for continuing a checkpoint's run, whose flags were `saved`: only RESUMABLE flags may
+    differ; any other difference raises ValueError naming the flag."""
+    for field in dataclasses.fields(Args):
+        value, before = getattr(args, field.name), saved.get(field.name, getattr(args, field.name))
+        if field.name not in RESUMABLE and value != before:
+            flag = f"--{field.name.replace('_', '-')}"
+            raise ValueError(f"{flag} is {value} but the checkpoint's run has {before}; a resumed run keeps "
+                             f"its flags except {', '.join('--' + n.replace('_', '-') for n in RESUMABLE if hasattr(args, n))}")
+    return args
+
+
+def random_streams(generators: dict[str, np.random.Generator]) -> dict:
+    """Every random stream's state as plain values: python's, torch's and the named numpy
+    generators' (numpy's global stream is seeded, but nothing draws from it)."""
+    return {"python": random.getstate(), "torch": torch.get_rng_state(),
+            **{name: generator.bit_generator.state for name, generator in generators.items()}}
+
+
+def restore_random_streams(states: dict, generators: dict[str, np.random.Generator]) -> None:
+    random.setstate(states["python"])
+    torch.set_rng_state(states["torch"])
+    for name, generator in generators.items():
+        generator.bit_generator.state = states[name]
+
+
+def keep_events_until(paths: list[str], writer: SummaryWriter, global_step: int, episodes: int) -> None:
+    """Copy the events of the run's old TensorBoard files `paths` up to the checkpoint (its global
+    step, or its episode count for BY_EPISODE tags; no evaluation) into `writer`'s new file, then
+    delete the old files: the resumed curves go on with nothing logged twice. Events that two
+    files share (a resume cut short between the copy and the deletion) are copied once."""
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+
+    seen = set()
+    for path in paths:
+        for data in RawEventFileLoader(path).Load():  # as written (the other loaders convert the values)
+            event = Event.FromString(data)
+            if not event.HasField("summary") or not event.summary.value:
+                continue  # the file's version record, which the new file has its own of
+            tag = event.summary.value[0].tag
+            limit = episodes if tag in BY_EPISODE else global_step
+            if event.step <= limit and not tag.startswith("eval/") and data not in seen:
+                seen.add(data)
+                writer.file_writer.add_event(event, walltime=event.wall_time)
+    writer.flush()
+    for path in paths:
+        os.remove(path)
+
+
+def check_finite(losses: dict[str, float], network: nn.Module, global_step: int, checkpoint: str | None) -> None:
+    """Raise Diverged where a loss or a weight of `network` is NaN or infinite."""
+    bad = [f"{name} {value}" for name, value in losses.items() if not math.isfinite(value)]
+    if not all(bool(torch.isfinite(p).all()) for p in network.parameters()):
+        bad.append("a weight that is not finite")
+    if bad:
+        raise Diverged(f"diverged at step {global_step} ({', '.join(bad)}); "
+                       f"the last good checkpoint is {checkpoint or 'none (see --checkpoint-frequency)'}")
+
+
+def save_checkpoint(run_dir: str, args: Args, global_step: int, gradient_steps: int, seconds: float,
+                    episodes: Episodes, autoreset: np.ndarray, q_network: QNetwork, target_network: QNetwork,
+                    optimizer: torch.optim.Optimizer, rb: ReplayBuffer, generators: dict) -> str:
+    """All that the serial loop needs to go on from this step: the networks, the optimizer, the
+    whole replay memory, every random stream, the counters and the finished episodes."""
+    return write_checkpoint(run_dir, {
+        "script": SCRIPT, "args": dataclasses.asdict(args), "global_step": global_step,
+        "gradient_steps": gradient_steps, "seconds": seconds, "episodes": episodes.state(),
+        "autoreset": autoreset.tolist(), "q_network": q_network.state_dict(),
+        "target_network": target_network.state_dict(), "optimizer": optimizer.state_dict(),
+        "replay_buffer": rb.state(), "random_streams": random_streams(generators)})
+
+
 def main(args: Args) -> dict:
-    """Train; return the run's summary (see `run_summary`), with the trained network and the
-    replay buffer under "objects"."""
+    """Train, or with --load-model only evaluate; return the run's summary (see `run_summary`),
+    with the trained network and the replay buffer under "objects"."""
     check_args(args)
+    if args.load_model:
+        return evaluate_saved_model(args)
     observation_space, action_space = check_env(args.env_id)
     check_vector_mode(args)
-    run_dir = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    restored, checkpoint_path = read_checkpoint(args.resume) if args.resume else (None, None)
+    if restored:
+        resumed_args(args, restored["args"])
+    run_dir = args.resume or os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    old_events = sorted(glob.glob(os.path.join(glob.escape(run_dir), "events.out.tfevents.*"))) if restored else []
     writer = SummaryWriter(run_dir)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
-    )
+    if restored:  # the curves go on from the checkpoint; the run is unfinished again until its new end
+        keep_events_until(old_events, writer, restored["global_step"], len(restored["episodes"]["returns"]))
+        if os.path.exists(os.path.join(run_dir, "completed.json")):
+            os.remove(os.path.join(run_dir, "completed.json"))
+    else:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+        )
 
     # --- set-up: seeding, the envs, the networks, the replay memory
     random.seed(args.seed)
@@ -859,20 +1090,36 @@ def main(args: Args) -> dict:
     else:
         envs, actor = make_vector_env(args, run_dir), None
         envs.action_space.seed(args.seed)
+    generators = {} if args.pipeline else {"explore": explore_rng, "action_space": envs.action_space.np_random}
 
     global_step = gradient_steps = 0
-    epsilon = epsilon_at(0, args.start_e, args.end_e, args.epsilon_decay)
     # Envs whose previous step ended an episode: their next step() is gymnasium's autoreset,
     # which ignores the action and returns the first observation of a new episode.
     autoreset = np.zeros(args.num_envs, dtype=bool)
     progress = Progress(args.total_episodes, args.total_timesteps)
     timer = PhaseTimer("env", "act", "update")
-    interrupted, failure = False, None
-    start_time = time.perf_counter()
+    interrupted, failure, diverged, checkpoint_seconds = False, None, False, 0.0
+    start_time = time.perf_counter() - (restored["seconds"] if restored else 0.0)
     episodes = Episodes(args.num_envs, writer, start_time)
-    counts = {"global_step": 0, "gradient_steps": 0, "episodes": 0}  # as --pipeline's learner counts them
+    # as --pipeline's learner counts them, and the step of the last SPS logged
+    counts = {"global_step": 0, "gradient_steps": 0, "episodes": 0, "sps_logged_at": -1}
+    if restored:
+        q_network.load_state_dict(restored["q_network"])
+        target_network.load_state_dict(restored["target_network"])
+        optimizer.load_state_dict(restored["optimizer"])
+        rb.restore(restored["replay_buffer"])
+        restore_random_streams(restored["random_streams"], generators)
+        episodes.restore(restored["episodes"])
+        global_step, gradient_steps = restored["global_step"], restored["gradient_steps"]
+        autoreset = np.array(restored["autoreset"], dtype=bool)
+        print(f"resuming {run_dir} at step {global_step}, episode {len(episodes.returns)}", file=sys.stderr)
+    epsilon = epsilon_at(len(episodes.returns), args.start_e, args.end_e, args.epsilon_decay)
 
-    obs = None if args.pipeline else envs.reset(seed=args.seed)[0]
+    # a resumed run's envs start new episodes; the interrupted ones are dropped
+    obs = None if args.pipeline else envs.reset(seed=(args.seed + global_step) % 2**31)[0]
+    if restored and autoreset.any():  # the vector step that gymnasium's autoreset would have spent on them
+        epsilon_greedy(acting_q_network, obs, epsilon, explore_rng, envs.action_space)
+        autoreset[:] = False
     try:
         if args.pipeline:
             learn_beside_actor(actor, args, q_network, target_network, optimizer, rb, device, episodes, timer,
@@ -911,20 +1158,35 @@ def main(args: Args) -> dict:
                             if device.type != "cpu":
                                 acting_q_network.sync()
                             if gradient_steps % 100 == 0:
-                                writer.add_scalar("losses/td_loss", loss.item(), global_step)
+                                td_loss = loss.item()
+                                check_finite({"td_loss": td_loss}, q_network, global_step, checkpoint_path)
+                                writer.add_scalar("losses/td_loss", td_loss, global_step)
                                 writer.add_scalar("losses/q_values", q_taken.item(), global_step)
                     if steps_crossed(step_before, global_step, args.target_network_frequency):
                         target_network.load_state_dict(q_network.state_dict())
                 if steps_crossed(step_before, global_step, 1000):
                     writer.add_scalar("charts/SPS", int(global_step / (time.perf_counter() - start_time)), global_step)
+                    counts["sps_logged_at"] = global_step
                     timer.log(writer, global_step)
+
+                # --- checkpoint: every checkpoint_frequency env steps, and at the end
+                done = len(episodes.returns) >= args.total_episodes or global_step >= args.total_timesteps
+                if args.checkpoint_frequency and (done or steps_crossed(step_before, global_step,
+                                                                        args.checkpoint_frequency)):
+                    started = time.perf_counter()
+                    check_finite({}, q_network, global_step, checkpoint_path)
+                    checkpoint_path = save_checkpoint(run_dir, args, global_step, gradient_steps,
+                                                      started - start_time, episodes, autoreset, q_network,
+                                                      target_network, optimizer, rb, generators)
+                    checkpoint_seconds += time.perf_counter() - started
     except KeyboardInterrupt:
         interrupted = True
         global_step = actor.state["global_step"] if args.pipeline else global_step
         print(f"\ninterrupted at step {global_step}, episode {len(episodes.returns)}; closing the run", file=sys.stderr)
-    except ActorFailed as error:
-        failure = str(error)
-        print(f"\n{failure}; stopping the run at step {actor.state['global_step']}", file=sys.stderr)
+    except (ActorFailed, Diverged) as error:
+        failure, diverged = str(error), isinstance(error, Diverged)
+        print(f"\n{failure}; stopping the run at step {actor.state['global_step'] if args.pipeline else global_step}",
+              file=sys.stderr)
     finally:
         # --- teardown: whatever stopped the loop, the log and the model are kept
         if args.pipeline:
@@ -934,50 +1196,109 @@ def main(args: Args) -> dict:
         else:
             close_envs(envs, args.vector_mode, interrupted)
         sps = int(global_step / max(time.perf_counter() - start_time, 1e-9))
-        writer.add_scalar("charts/SPS", sps, global_step)
+        if counts["sps_logged_at"] != global_step:  # once per step
+            writer.add_scalar("charts/SPS", sps, global_step)
         progress.update(len(episodes.returns), global_step, episodes.recent_mean(empty=0.0), sps)
         progress.close()
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model") if args.save_model else None
-        if model_path:
-            torch.save(q_network.state_dict(), model_path)
+        if model_path and not diverged:  # a diverged network is no model; its last checkpoint is
+            save_model(model_path, q_network, args)
         writer.flush()
 
     stopped = interrupted or failure is not None
-    eval_returns = evaluate(q_network, args, device, writer) if args.eval_episodes and not stopped else None
+    eval_returns = (evaluate(q_network, args, device, writer, run_dir) if args.eval_episodes and not stopped
+                    else None)
     writer.close()
     summary = run_summary(run_dir, episodes, global_step, sps, start_time, gradient_steps=gradient_steps,
-                          interrupted=interrupted, failure=failure, model_path=model_path, eval_returns=eval_returns)
+                          interrupted=interrupted, failure=failure, model_path=model_path, eval_returns=eval_returns,
+                          checkpoint=checkpoint_path, checkpoint_seconds=checkpoint_seconds,
+                          resumed_at_step=restored["global_step"] if restored else None)
     if not stopped:
         mark_completed(run_dir, summary)
     return {**summary, "objects": {"q_network": q_network, "replay_buffer": rb}}
 
 
 def cli(argv: list[str] | None = None) -> Args:
-    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr."""
+    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr.
+    With --resume RUN_DIR and no preset, the flags default to those the checkpoint's run had."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    name = DEFAULT_PRESET
+    name = None
     if argv and not argv[0].startswith("-"):
         name = argv.pop(0)
         if name not in PRESETS:
             fail(f"unknown preset '{name}'; choose one of: {', '.join(PRESETS)}")
+    saved = None
+    if (resume_dir := flag_value(argv, "--resume")) is not None:
+        try:
+            saved = read_checkpoint(resume_dir)[0]["args"]
+        except CheckpointError as error:
+            fail(str(error))
+    names = {field.name for field in dataclasses.fields(Args)}
+    default = (PRESETS[name or DEFAULT_PRESET].args if name or saved is None
+               else Args(**{k: v for k, v in saved.items() if k in names}))
     listing = "\n".join(f"  {key:<27} {preset.description}" for key, preset in PRESETS.items())
+    this = f"preset '{name or DEFAULT_PRESET}'" if name or saved is None else "the checkpoint's run"
     description = (
-        f"Double DQN. Usage: ddqn.py [PRESET] [FLAGS]; this is preset '{name}'.\n\n"
+        f"Double DQN. Usage: ddqn.py [PRESET] [FLAGS]; this is {this}.\n\n"
         f"Presets (default '{DEFAULT_PRESET}'):\n{listing}"
     )
-    args = tyro.cli(Args, default=PRESETS[name].args, args=argv, description=description, prog="ddqn.py")
+    args = tyro.cli(Args, default=default, args=argv, description=description, prog=SCRIPT)
     try:
         check_args(args)
-        check_env(args.env_id)
+        observation_space, action_space = check_env(args.env_id)
         check_vector_mode(args)
+        check_runs_dir(args.runs_dir)
+        obs_dim, n_actions = int(np.prod(observation_space.shape)), int(action_space.n)
+        check_memory(args.buffer_size * (2 * obs_dim * 4 + 8 + 4 + 4)
+                     + 6 * 4 * (args.hidden_size * (obs_dim + 3 + n_actions) + n_actions),
+                     "--buffer-size and --hidden-size")
+        if saved is not None:
+            resumed_args(args, saved)
+        if args.load_model:
+            load_model(args, obs_dim, n_actions)
     except ValueError as error:
         fail(str(error))
     return args
 
 
+def flag_value(argv: list[str], flag: str) -> str | None:
+    """The value given to `flag` in argv ('--flag value' or '--flag=value'), or None."""
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(flag + "="):
+            return arg.split("=", 1)[1]
+    return None
+
+
 def fail(message: str) -> None:
-    print(f"ddqn.py: error: {message}", file=sys.stderr)
+    print(f"{SCRIPT}: error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def check_runs_dir(path: str) -> None:
+    """Raise ValueError unless run folders can be made under `path`."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except FileExistsError:
+        raise ValueError(f"--runs-dir {path} is a file, not a folder") from None
+    except OSError as error:
+        raise ValueError(f"--runs-dir {path}: cannot make the folder ({error.strerror})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"--runs-dir {path}: the folder is not writable")
+
+
+def check_memory(needed_bytes: int, flags: str) -> None:
+    """Raise ValueError where the storage that `flags` size would not fit in the memory this
+    machine has available (an estimate made before anything is allocated)."""
+    try:
+        with open("/proc/meminfo") as f:
+            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration):
+        available = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if needed_bytes > available:
+        raise ValueError(f"{flags} need about {needed_bytes / 2**30:.1f} GiB of memory; "
+                         f"this machine has {available / 2**30:.1f} GiB available")
 
 
 def check_args(args: Args) -> None:
@@ -1002,8 +1323,12 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--end-e ({args.end_e}) cannot exceed --start-e ({args.start_e})")
     if not 0 < args.epsilon_decay <= 1:
         raise ValueError(f"--epsilon-decay must lie in (0, 1], got {args.epsilon_decay}")
-    if args.learning_starts < 0 or args.eval_episodes < 0:
-        raise ValueError("--learning-starts and --eval-episodes cannot be negative")
+    if args.learning_starts < 0 or args.eval_episodes < 0 or args.checkpoint_frequency < 0:
+        raise ValueError("--learning-starts, --eval-episodes and --checkpoint-frequency cannot be negative")
+    if not 0 <= args.seed < 2**31:
+        raise ValueError(f"--seed must lie in [0, 2**31), got {args.seed}")
+    if args.resume and (args.pipeline or args.load_model):
+        raise ValueError("--resume continues a serial training run: not with --pipeline or --load-model")
 
 
 def check_env(env_id: str) -> tuple[gym.Space, gym.Space]:
@@ -1039,7 +1364,11 @@ def check_vector_mode(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    summary = main(cli())
+    args = cli()
+    summary = main(args)
+    if args.load_model:
+        print(f"returns written to {os.path.join(summary['run_dir'], 'eval.json')}")
+        sys.exit(0)
     print(f"run folder: {summary['run_dir']}")
     print(f"episodes {summary['episodes']}, steps {summary['global_step']}, SPS {summary['sps']}")
     print(f"mean return of the last 100 episodes {summary['mean_recent_return']:.1f}; best 100-episode mean "

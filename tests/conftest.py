@@ -56,4 +56,5 @@ def ppo():
 
 @pytest.fixture(scope="session")
 def ppo_continuous():
+    register_test_envs()
     return load_script("ppo_continuous")

@@ -24,6 +24,9 @@ import common  # benchmarks/, put on the path by conftest.py
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COUNTING_ENV_ID = "CountingEnv-v0"
 FAILING_ENV_ID = "FailingEnv-v0"
+CHOICE_ENV_ID = "ChoiceEnv-v0"
+CONTINUOUS_CHOICE_ENV_ID = "ContinuousChoiceEnv-v0"
+INFINITE_REWARD_ENV_ID = "InfiniteRewardEnv-v0"
 
 
 class CountingEnv(gym.Env):
@@ -84,12 +87,63 @@ class FailingEnv(gym.Env):
         return self.env.step(action)
 
 
+class ChoiceEnv(gym.Env):
+    """Episodes of 5 steps that start from the same observation whatever the seed; each step pays
+    the action (0 or 1), or with continuous actions 1 - |a - 0.5|. The returns depend on the
+    policy and its random draws alone, so a resumed run can be compared with an uninterrupted one."""
+
+    LENGTH = 5
+
+    def __init__(self, continuous: bool = False):
+        self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float32)
+        self.continuous = continuous
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,)) if continuous else gym.spaces.Discrete(2)
+        self.t = 0
+
+    def observation(self):
+        return np.array([self.t / self.LENGTH, 1.0], dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.observation(), {}
+
+    def step(self, action):
+        self.t += 1
+        reward = 1.0 - abs(float(action[0]) - 0.5) if self.continuous else float(action)
+        return self.observation(), reward, self.t >= self.LENGTH, False, {}
+
+
+class InfiniteRewardEnv(ChoiceEnv):
+    """ChoiceEnv whose rewards become infinite after 200 steps, as a simulator that blows up would."""
+
+    def __init__(self, continuous: bool = False):
+        super().__init__(continuous)
+        self.steps = 0
+
+    def step(self, action):
+        self.steps += 1
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs, float("inf") if self.steps > 200 else reward, terminated, truncated, info
+
+
+class RunsCode:
+    """Unpickling this creates the file `path`: a stand-in for code hidden in a tampered checkpoint."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def __reduce__(self):
+        return open, (self.path, "w")
+
+
 def register_test_envs() -> None:
-    """CountingEnv and FailingEnv, registered in this process (a forked worker inherits them)."""
-    if COUNTING_ENV_ID not in gym.registry:
-        gym.register(COUNTING_ENV_ID, entry_point=CountingEnv)
-    if FAILING_ENV_ID not in gym.registry:
-        gym.register(FAILING_ENV_ID, entry_point=FailingEnv)
+    """The test envs above, registered in this process (a forked worker inherits them)."""
+    entries = {COUNTING_ENV_ID: CountingEnv, FAILING_ENV_ID: FailingEnv, CHOICE_ENV_ID: ChoiceEnv,
+               CONTINUOUS_CHOICE_ENV_ID: lambda: ChoiceEnv(continuous=True), INFINITE_REWARD_ENV_ID: InfiniteRewardEnv}
+    for env_id, entry_point in entries.items():
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point=entry_point)
 
 
 def event_file(run_dir: str) -> str:
@@ -254,6 +308,44 @@ def interrupt_run(name: str, argv: list[str], runs_dir):
     result = finish_run(process, seen, runs_dir)
     assert_gone(children)
     return result
+
+
+def kill_after_first_checkpoint(name: str, argv: list[str], runs_dir) -> str:
+    """Start a script, SIGKILL it as soon as its first checkpoint is in its run folder (no handler
+    runs, as after an out-of-memory kill), and return the run folder."""
+    process = subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    try:
+        while not glob.glob(os.path.join(str(runs_dir), "*", "checkpoint.pt")):
+            assert process.poll() is None, f"the run ended before its first checkpoint: {process.stderr.read()}"
+            assert time.monotonic() < deadline, "no checkpoint within 300 s"
+            time.sleep(0.02)
+    finally:
+        process.kill()
+        process.wait()
+    (run_dir,) = glob.glob(os.path.join(str(runs_dir), "*"))
+    assert not os.path.exists(os.path.join(run_dir, "completed.json")), "the run finished before the kill"
+    return run_dir
+
+
+# tags that several episodes ending on one vector step log at the same step
+SAME_STEP_TAGS = {"charts/episodic_return", "charts/episodic_length", "charts/epsilon"}
+
+
+def assert_curves_continue(run_dir: str, episodes: int) -> None:
+    """After a resume the run has one event file whose every scalar is logged once per step, in
+    increasing order (per episode for the episode-ending tags), and one return per episode."""
+    events = read_events(run_dir)
+    for tag in events.Tags()["scalars"]:
+        steps = [event.step for event in events.Scalars(tag)]
+        if tag in SAME_STEP_TAGS:
+            assert steps == sorted(steps), tag
+        else:
+            assert all(a < b for a, b in zip(steps, steps[1:])), (tag, steps)
+    assert len(events.Scalars("charts/episodic_return")) == episodes
+    assert len(events.Tensors("hyperparameters/text_summary")) == 1
 
 
 def assert_marked_completed(summary: dict) -> None:

@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_a_killed_learner_takes_its_workers,
-                     assert_a_killed_worker_stops_the_run, assert_bars_below_every_measured_seed,
-                     assert_cartpole_learned, assert_cli_error, assert_gone, assert_marked_completed,
-                     assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
-                     interrupt_run, read_events, run_from_shell, scalar_tags, shared_memory_entries, text_tags)
+from helpers import (CHOICE_ENV_ID, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
+                     assert_a_killed_learner_takes_its_workers, assert_a_killed_worker_stops_the_run,
+                     assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
+                     assert_curves_continue, assert_gone, assert_marked_completed, assert_presets_are_valid,
+                     assert_seed_determines_run, assert_time_shares, descendants, interrupt_run,
+                     kill_after_first_checkpoint, RunsCode, read_events, run_from_shell, scalar_tags, shared_memory_entries,
+                     text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -266,6 +268,20 @@ BAD_INPUTS = [
     (["--num-envs", "0"], "--num-envs must be at least 1"),
     (["--learning-rate", "0"], "--learning-rate must be positive"),
     (["--gamma", "1.5"], "--gamma must lie in [0, 1]"),
+    (["--seed", "-1"], "--seed must lie in [0, 2**31), got -1"),
+    # 48 bytes per CartPole transition (two observations of 4 float32, an int64 action, two float32)
+    (["--buffer-size", "100000000000"], "--buffer-size and --hidden-size need about 4470.3 GiB of memory"),
+    (["--hidden-size", "10000000000"], "--buffer-size and --hidden-size need about"),
+    (["--runs-dir", "/proc/nope"], "--runs-dir /proc/nope: cannot make the folder"),
+    (["--runs-dir", __file__], f"--runs-dir {__file__} is a file, not a folder"),
+    (["--checkpoint-frequency", "-1"], "--checkpoint-frequency cannot be negative"),
+    (["--resume", "/no/such/run"], "--resume /no/such/run: no such run folder"),
+    (["--resume", os.path.dirname(__file__)], "the run folder has no checkpoint.pt"),
+    (["--load-model", "/no/such.cleanrl_model"], "/no/such.cleanrl_model does not exist"),
+    (["--end-e", "0.5", "--start-e", "0.4"], "--end-e (0.5) cannot exceed --start-e (0.4)"),
+    (["--num-envs", "8", "--buffer-size", "4", "--batch-size", "4"], "--num-envs (8) cannot exceed --buffer-size (4)"),
+    (["--learning-starts", "-1"], "cannot be negative"),
+    (["--eval-episodes", "-1"], "cannot be negative"),
 ]
 
 
@@ -316,14 +332,132 @@ def test_same_seed_same_returns(ddqn, tmp_path):
 
 def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--eval-episodes", "3"))
-    loaded = ddqn.QNetwork(4, 2, 64)
-    loaded.load_state_dict(torch.load(summary["model_path"]))
+    loaded = ddqn.load_model(short_args(ddqn, tmp_path, "--load-model", summary["model_path"]), 4, 2)
     x = torch.randn(5, 4)
     torch.testing.assert_close(loaded(x), summary["objects"]["q_network"](x))
     assert len(summary["eval_returns"]) == 3
     assert len(read_events(summary["run_dir"]).Scalars("eval/episodic_return")) == 3
     with open(os.path.join(summary["run_dir"], "completed.json")) as f:
         assert json.load(f)["eval_returns"] == pytest.approx(list(summary["eval_returns"]))
+    # evaluated alone, the saved network acts as it did at the end of training: the same returns
+    evaluated = ddqn.main(short_args(ddqn, tmp_path / "eval", "--load-model", summary["model_path"],
+                                     "--eval-episodes", "3"))
+    assert evaluated["returns"] == summary["eval_returns"] and evaluated["deterministic"]
+    with open(os.path.join(evaluated["run_dir"], "eval.json")) as f:
+        assert json.load(f)["returns"] == summary["eval_returns"]
+    assert len(read_events(evaluated["run_dir"]).Scalars("eval/episodic_return")) == 3
+
+
+def test_eval_stochastic_explores_at_end_e(ddqn, tmp_path):
+    summary = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--total-timesteps", "50"))
+    flags = ["--load-model", summary["model_path"], "--eval-episodes", "3"]
+    greedy = ddqn.main(short_args(ddqn, tmp_path / "a", *flags))
+    random_policy = ddqn.main(short_args(ddqn, tmp_path / "b", *flags, "--eval-stochastic", "--end-e", "1.0",
+                                         "--start-e", "1.0"))
+    assert not random_policy["deterministic"] and random_policy["returns"] != greedy["returns"]
+
+
+def test_a_model_of_another_env_or_script_is_refused_in_one_line(ddqn, ppo, tmp_path, capsys):
+    model = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--total-timesteps", "50"))["model_path"]
+    assert_cli_error(ddqn, ["lunarlander", "--load-model", model], "trained on CartPole-v1, not LunarLander-v3",
+                     capsys)
+    ppo_model = ppo.main(ppo.cli(["cartpole", "--runs-dir", str(tmp_path / "ppo"), "--total-timesteps", "64",
+                                  "--update-timesteps", "32", "--save-model"]))["model_path"]
+    assert_cli_error(ddqn, ["--load-model", ppo_model], "not a model saved by ddqn.py --save-model", capsys)
+    torch.save({"script": "ddqn.py", "env_id": "CartPole-v1", "hidden_size": 64,
+                "q_network": {"network.0.weight": torch.zeros(64, 3)}}, tmp_path / "narrow.cleanrl_model")
+    assert_cli_error(ddqn, ["--load-model", str(tmp_path / "narrow.cleanrl_model")],
+                     "its weights do not fit the network", capsys)
+
+
+# --- checkpoints, resuming, divergence ---------------------------------------------------------
+
+
+def choice_args(ddqn, runs_dir, *flags):
+    """ChoiceEnv (returns that depend on every random draw): 40 steps, a gradient step every 2."""
+    return ddqn.cli(["--env-id", CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "40",
+                     "--max-episode-steps", "5", "--batch-size", "4", "--buffer-size", "30", "--train-frequency", "2",
+                     "--target-network-frequency", "6", "--epsilon-decay", "0.7", *flags])
+
+
+@pytest.mark.parametrize("checkpoint_at", [20, 22], ids=["after-an-episode", "mid-episode"])
+def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ddqn, tmp_path, checkpoint_at):
+    whole = ddqn.main(choice_args(ddqn, tmp_path / "whole"))
+    first = ddqn.main(choice_args(ddqn, tmp_path / "part", "--total-timesteps", str(checkpoint_at)))
+    state, path = ddqn.read_checkpoint(first["run_dir"])
+    assert state["global_step"] == checkpoint_at and path.endswith("checkpoint.pt")
+    rest = ddqn.main(choice_args(ddqn, tmp_path / "part", "--resume", first["run_dir"]))
+    assert rest["run_dir"] == first["run_dir"] and rest["global_step"] == 40 and rest["resumed_at_step"] == checkpoint_at
+    if checkpoint_at == 20:  # an episode had just ended: nothing is dropped, and the run is the same run
+        assert rest["episode_returns"] == whole["episode_returns"]
+        for a, b in zip(rest["objects"]["q_network"].parameters(), whole["objects"]["q_network"].parameters()):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    else:  # the episode running at the checkpoint is dropped: 4 finished by step 22, 3 more from 23 to 40
+        assert rest["episode_returns"][:4] == first["episode_returns"] and rest["episodes"] == 7
+    assert_curves_continue(rest["run_dir"], rest["episodes"])
+    assert_marked_completed(rest)
+
+
+def test_the_restored_replay_memory_equals_the_saved_one(ddqn, tmp_path):
+    first = ddqn.main(choice_args(ddqn, tmp_path, "--buffer-size", "16"))  # 40 transitions wrapped in 16 slots
+    again = ddqn.main(choice_args(ddqn, tmp_path, "--buffer-size", "16", "--resume", first["run_dir"]))
+    saved, restored = first["objects"]["replay_buffer"], again["objects"]["replay_buffer"]
+    assert (restored.pos, restored.size) == (saved.pos, saved.size) == (8, 16)
+    for name in ddqn.ReplayBuffer.FIELDS:
+        np.testing.assert_array_equal(getattr(restored, name), getattr(saved, name))
+    assert restored.rng.bit_generator.state == saved.rng.bit_generator.state
+
+
+def test_a_truncated_checkpoint_falls_back_to_the_one_before(ddqn, tmp_path, capsys):
+    first = ddqn.main(choice_args(ddqn, tmp_path, "--checkpoint-frequency", "10"))
+    path = os.path.join(first["run_dir"], "checkpoint.pt")
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) // 2)
+    state, used = ddqn.read_checkpoint(first["run_dir"])
+    assert used == path + ".previous" and state["global_step"] == 40 - 10
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"ddqn.py: {path} cannot be read (") and line.endswith("using the checkpoint before it")
+
+
+def test_a_tampered_checkpoint_is_refused_without_running_it(ddqn, tmp_path, capsys):
+    first = ddqn.main(choice_args(ddqn, tmp_path))
+    marker = tmp_path / "code-ran"
+    torch.save({"script": "ddqn.py", "payload": RunsCode(str(marker))}, os.path.join(first["run_dir"], "checkpoint.pt"))
+    with pytest.raises(ddqn.CheckpointError, match="cannot be read .*no checkpoint before it"):
+        ddqn.read_checkpoint(first["run_dir"])
+    assert not marker.exists()
+
+
+def test_resuming_with_other_flags_names_the_flag(ddqn, tmp_path, capsys):
+    first = ddqn.main(choice_args(ddqn, tmp_path))
+    assert_cli_error(ddqn, ["--resume", first["run_dir"], "--learning-rate", "0.5"],
+                     "--learning-rate is 0.5 but the checkpoint's run has 0.001", capsys)
+    # the budgets may grow, and without a preset the flags are the checkpoint's
+    args = ddqn.cli(["--resume", first["run_dir"], "--total-timesteps", "60"])
+    assert args.env_id == CHOICE_ENV_ID and args.batch_size == 4 and args.total_timesteps == 60
+
+
+def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
+    argv = ["cartpole", "--total-timesteps", "6000", "--checkpoint-frequency", "1000"]
+    run_dir = kill_after_first_checkpoint("ddqn", argv, tmp_path)
+    result = run_from_shell("ddqn", *argv, "--resume", run_dir, "--runs-dir", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    with open(os.path.join(run_dir, "completed.json")) as f:
+        summary = json.load(f)
+    assert summary["global_step"] == 6000 and summary["resumed_at_step"] % 1000 == 0
+    assert_curves_continue(run_dir, summary["episodes"])
+
+
+def test_an_infinite_reward_stops_the_run_naming_the_step(ddqn, tmp_path, capsys):
+    summary = ddqn.main(choice_args(ddqn, tmp_path, "--env-id", INFINITE_REWARD_ENV_ID, "--total-timesteps", "2000",
+                                    "--checkpoint-frequency", "100", "--save-model"))
+    assert re.fullmatch(r"diverged at step \d+ \((td_loss (nan|inf)|a weight that is not finite)\); the last good checkpoint is .*checkpoint\.pt",
+                        summary["failure"]), summary["failure"]
+    state, _ = ddqn.read_checkpoint(summary["run_dir"])
+    assert state["global_step"] <= 300 and all(torch.isfinite(v).all() for v in state["q_network"].values())
+    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
+    assert summary["model_path"] and not os.path.exists(summary["model_path"])  # a diverged network is not saved
+    assert "charts/episodic_return" in scalar_tags(summary["run_dir"])
 
 
 def test_capture_video_writes_the_first_envs_episodes(ddqn, tmp_path):
