@@ -931,8 +931,9 @@ def read_file(path: str) -> dict:
     except FileNotFoundError:
         raise CheckpointError(f"{path} does not exist") from None
     except Exception as error:  # truncated, corrupt, or holding objects other than tensors and plain values
-        lines = str(error).strip().splitlines()
-        raise CheckpointError(f"{path} cannot be read ({lines[0] if lines else type(error).__name__})") from None
+        lines = [line.strip() for line in str(error).splitlines() if line.strip()] or [type(error).__name__]
+        refusal = [line.split(" was not an allowed")[0] for line in lines if "WeightsUnpickler error" in line]
+        raise CheckpointError(f"{path} cannot be read ({(refusal or lines)[0]})") from None
 
 
 def write_checkpoint(run_dir: str, state: dict) -> str:

@@ -22,7 +22,9 @@ from __future__ import annotations
 import copy
 import ctypes
 import dataclasses
+import glob
 import json
+import math
 import mmap
 import multiprocessing
 import os
@@ -64,6 +66,14 @@ class Args:
     """save the agent (and the observation statistics) into the run folder at the end, also when interrupted"""
     eval_episodes: int = 0
     """after training, run this many greedy episodes and log their mean and std"""
+    eval_stochastic: bool = False
+    """evaluate by sampling: sample from the Gaussian (at the std the training ended with) instead of taking its mean"""
+    load_model: str | None = None
+    """evaluate this saved model (--save-model's file) for --eval-episodes episodes (10 if 0), without training"""
+    checkpoint_frequency: int = 500_000
+    """environment steps between checkpoints into the run folder, plus one at the end (0: none)"""
+    resume: str | None = None
+    """continue the run in this run folder from its checkpoint; other flags must match it, except the budgets"""
 
     env_id: str = "BipedalWalker-v3"
     """the Gymnasium environment id (continuous actions)"""
@@ -169,6 +179,7 @@ PRESETS: dict[str, Preset] = named({
         **BEYOND),
 })
 DEFAULT_PRESET = "bipedalwalker"
+SCRIPT = "ppo_continuous.py"
 
 
 def make_env(env_id: str, idx: int, max_episode_steps: int, capture_video: bool, run_dir: str):
@@ -315,7 +326,8 @@ class Rollout:
     of the loss. The collector also records what the learner needs from it and nothing else:
     each step's raw rewards and wall clock (for the episode log), and after the last step the
     values of the observations it stopped at, the observation statistics, the seconds it spent
-    in the env and in acting, and the version of the weights it acted with."""
+    in the env and in acting, the version of the weights it acted with, and for a checkpoint the
+    reward statistics and the acting stream's state."""
 
     obs: np.ndarray
     actions: np.ndarray
@@ -333,6 +345,8 @@ class Rollout:
     obs_count: np.ndarray  # [1]
     phase_seconds: np.ndarray  # [2]: in the env, in acting
     policy_version: np.ndarray  # [1]: the number of updates behind the weights that acted
+    return_stats: np.ndarray  # [3]: with --norm-reward, the scaler's mean, var and count of discounted returns
+    acting_rng: np.ndarray  # [6]: the acting stream's state after the last step (`rng_to_words`)
     action_std: np.ndarray  # [1]: the scheduled std of the last step, which the update uses
 
     @classmethod
@@ -348,6 +362,7 @@ class Rollout:
                    last_values=alloc((num_envs,), dtype=np.float32), obs_mean=alloc((obs_dim,), dtype=np.float64),
                    obs_var=alloc((obs_dim,), dtype=np.float64), obs_count=alloc((1,), dtype=np.float64),
                    phase_seconds=alloc((2,), dtype=np.float64), policy_version=alloc((1,), dtype=np.int64),
+                   return_stats=alloc((3,), dtype=np.float64), acting_rng=alloc((6,), dtype=np.uint64),
                    action_std=alloc((1,), dtype=np.float64))
 
 
@@ -358,6 +373,21 @@ def shared_zeros(shape: tuple[int, ...], dtype) -> np.ndarray:
     dtype = np.dtype(dtype)
     count = int(np.prod(shape))
     return np.frombuffer(mmap.mmap(-1, max(count * dtype.itemsize, 1)), dtype=dtype, count=count).reshape(shape)
+
+
+def rng_to_words(rng: np.random.Generator, out: np.ndarray) -> None:
+    """A PCG64 generator's state as six 64-bit words (its 128-bit state and increment, then its
+    buffered 32-bit draw), which cross processes in shared memory."""
+    state = rng.bit_generator.state
+    words = (state["state"]["state"] >> 64, state["state"]["state"], state["state"]["inc"] >> 64,
+             state["state"]["inc"], state["has_uint32"], state["uinteger"])
+    out[:] = [word & (2**64 - 1) for word in words]
+
+
+def rng_state_from_words(words: np.ndarray) -> dict:
+    w = [int(word) for word in words]
+    return {"bit_generator": "PCG64", "state": {"state": w[0] << 64 | w[1], "inc": w[2] << 64 | w[3]},
+            "has_uint32": w[4], "uinteger": w[5]}
 
 
 class RunningMeanStd:
@@ -554,7 +584,7 @@ class Collector:
     trains on the observations as stored (already normalised), takes the observation statistics
     from each rollout to save and evaluate the model, and never needs the reward statistics."""
 
-    def __init__(self, args: Args, run_dir: str, policy: NumpyPolicy, obs_dim: int):
+    def __init__(self, args: Args, run_dir: str, policy: NumpyPolicy, obs_dim: int, restored: dict | None = None):
         self.envs = make_vector_env(args, run_dir)
         self.vector_mode = args.vector_mode
         self.policy = policy
@@ -566,7 +596,29 @@ class Collector:
         self.reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
         self.timer = PhaseTimer("env", "act")
         self.autoreset = np.zeros(args.num_envs, dtype=bool)  # envs whose next step is gymnasium's autoreset
-        self.obs = self.observe(self.envs.reset(seed=args.seed)[0])
+        self.restart_obs = None
+        if restored is None:
+            self.obs = self.observe(self.envs.reset(seed=args.seed)[0])
+        else:
+            self.restore(restored, self.envs.reset(seed=(args.seed + restored["global_step"]) % 2**31)[0])
+
+    def restore(self, restored: dict, raw_obs: np.ndarray) -> None:
+        """A checkpoint's statistics and acting stream, with the envs just reset: each env starts a
+        new episode (the interrupted ones are dropped). Where an episode ended on the checkpoint's
+        last step, the first step stands for gymnasium's autoreset, so that a run resumed after an
+        episode goes on exactly as the uninterrupted run."""
+        state = restored["collector"]
+        if self.obs_rms is not None:
+            self.obs_rms.mean, self.obs_rms.var = state["obs_mean"].numpy(), state["obs_var"].numpy()
+            self.obs_rms.count = state["obs_count"]
+        if self.reward_scaler is not None:
+            rms = self.reward_scaler.return_rms
+            rms.mean, rms.var, rms.count = (np.float64(x) for x in state["return_stats"])
+        self.policy.rng.bit_generator.state = state["acting_rng"]
+        self.global_step = restored["global_step"]
+        self.obs = raw_obs if self.obs_rms is None else self.obs_rms.normalize(raw_obs)
+        if any(state["autoreset"]):
+            self.autoreset[:], self.restart_obs = True, raw_obs
 
     def observe(self, raw_obs: np.ndarray) -> np.ndarray:
         if self.obs_rms is None:
@@ -587,8 +639,11 @@ class Collector:
                 actions, rollout.logprobs[step], rollout.values[step] = self.policy.act(self.obs, action_std)
             # the sampled action is stored (its log-probability is of it); the env gets it clipped
             with self.timer("env"):
-                raw_obs, rewards, terminations, truncations, _ = self.envs.step(
-                    np.clip(actions, self.action_low, self.action_high))
+                if self.restart_obs is None:
+                    raw_obs, rewards, terminations, truncations, _ = self.envs.step(
+                        np.clip(actions, self.action_low, self.action_high))
+                else:  # the autoreset that a resume stands for: no env steps
+                    raw_obs, rewards, terminations, truncations = self.restarted()
             rollout.ended_at[step] = time.perf_counter()
             dones = terminations | truncations
             rollout.actions[step] = actions
@@ -608,7 +663,18 @@ class Collector:
         rollout.phase_seconds[:] = self.timer.seconds["env"], self.timer.seconds["act"]
         self.timer.seconds = dict.fromkeys(self.timer.seconds, 0.0)
         rollout.policy_version[0] = policy_version
+        if self.reward_scaler is not None:
+            rms = self.reward_scaler.return_rms
+            rollout.return_stats[:] = rms.mean, rms.var, rms.count
+        rng_to_words(self.policy.rng, rollout.acting_rng)
         return rollout
+
+    def restarted(self) -> tuple[np.ndarray, ...]:
+        """The step after a resume, as gymnasium's autoreset returns it: the first observations, no
+        reward, no episode end."""
+        raw_obs, self.restart_obs = self.restart_obs, None
+        none = np.zeros(len(raw_obs), dtype=bool)
+        return raw_obs, np.zeros(len(raw_obs)), none, none.copy()
 
     def close(self, interrupted: bool) -> None:
         close_envs(self.envs, self.vector_mode, interrupted)
@@ -618,8 +684,8 @@ class Serial:
     """The report's order, in one process: collect a rollout with the latest weights, then update."""
 
     def __init__(self, args: Args, run_dir: str, agent: Agent, acting_seed: np.random.SeedSequence, obs_dim: int,
-                 action_dim: int):
-        self.collector = Collector(args, run_dir, NumpyPolicy(agent, acting_seed), obs_dim)
+                 action_dim: int, restored: dict | None = None):
+        self.collector = Collector(args, run_dir, NumpyPolicy(agent, acting_seed), obs_dim, restored)
         self.rollout = Rollout.zeros(args.update_timesteps // args.num_envs, args.num_envs, obs_dim, action_dim)
         self.version = 0
 
@@ -630,6 +696,10 @@ class Serial:
         """The weights after update `version`; the numpy policy views them, so only the version moves."""
         self.collector.policy.sync()
         self.version = version
+
+    def acting_weights(self) -> None:
+        """None: the next rollout acts with the learner's own weights."""
+        return None
 
     def close(self, interrupted: bool) -> None:
         self.collector.close(interrupted)
@@ -649,7 +719,7 @@ class Pipeline:
     the learner handles for both, and the kernel kills it when the learner dies."""
 
     def __init__(self, args: Args, run_dir: str, agent: Agent, acting_seed: np.random.SeedSequence, obs_dim: int,
-                 action_dim: int):
+                 action_dim: int, restored: dict | None = None):
         num_steps = args.update_timesteps // args.num_envs
         self.rollouts = [Rollout.zeros(num_steps, args.num_envs, obs_dim, action_dim, alloc=shared_zeros)
                          for _ in range(2)]
@@ -657,11 +727,14 @@ class Pipeline:
         self.stop = shared_zeros((1,), np.int8)
         write_weights(agent, self.weights)
         acting_agent = copy.deepcopy(agent).cpu()  # the collector never touches the learner's device
+        if restored is not None:  # the checkpoint's next rollout acts with the weights of the update before
+            self.weights[:] = restored["acting_weights"].numpy()
+            read_weights(self.weights, acting_agent)
         context = multiprocessing.get_context("fork")  # the shared memory and the objects pass by inheritance
         self.connection, child_end = context.Pipe()
         self.process = context.Process(target=run_collector, name="collector", args=(
             child_end, os.getpid(), args, run_dir, acting_agent, acting_seed, obs_dim, self.rollouts, self.weights,
-            self.stop))
+            self.stop, restored))
         self.process.start()
         child_end.close()
 
@@ -679,6 +752,11 @@ class Pipeline:
             self.connection.send(("weights", version))
         except OSError:
             raise self.died() from None
+
+    def acting_weights(self) -> torch.Tensor:
+        """The weights the rollout in flight acts with (those of the update before the last), for a
+        checkpoint taken before the last update's weights are published."""
+        return torch.from_numpy(self.weights.copy())
 
     def receive(self) -> tuple:
         # a dead collector closes its end of the pipe, but envs it forked may hold a copy open
@@ -743,15 +821,16 @@ def die_with_parent(parent_pid: int) -> None:
 
 def run_collector(connection, parent_pid: int, args: Args, run_dir: str, agent: Agent,
                   acting_seed: np.random.SeedSequence, obs_dim: int, rollouts: list[Rollout], weights: np.ndarray,
-                  stop: np.ndarray) -> None:
+                  stop: np.ndarray, restored: dict | None = None) -> None:
     """The collector process: fill rollout k, wait for the weights of update k (none before the
-    first), take them, hand rollout k over, and go on with k+1 in the other rollout's memory."""
+    first), take them, hand rollout k over, and go on with k+1 in the other rollout's memory. A
+    resumed collector's first rollout is no first: it waits for the weights of the checkpoint."""
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     collector, interrupted = None, False
     try:
-        collector = Collector(args, run_dir, NumpyPolicy(agent, acting_seed), obs_dim)
-        version, handed = 0, 0
+        collector = Collector(args, run_dir, NumpyPolicy(agent, acting_seed), obs_dim, restored)
+        version, handed = (0, 0) if restored is None else (restored["updates"] - 1, 1)
         while not stop[0]:
             collector.collect(rollouts[handed % 2], version, stop)
             if handed > 0:  # the learner's update on the rollout before brings the weights that act next
@@ -798,7 +877,7 @@ class Episodes:
             ret = float(self.running_returns[i])
             self.returns.append(ret)
             self.steps.append(global_step)
-            self.seconds.append(ended_at - self.start_time)
+            self.seconds.append(float(ended_at - self.start_time))
             self.recent.append(ret)
             self.writer.add_scalar("charts/episodic_return", ret, global_step)
             self.writer.add_scalar("charts/episodic_length", int(self.running_lengths[i]), global_step)
@@ -818,6 +897,14 @@ class Episodes:
 
     def recent_mean(self, empty: float = float("nan")) -> float:
         return float(np.mean(self.recent)) if self.recent else empty
+
+    def state(self) -> dict:
+        return {"returns": self.returns, "steps": self.steps, "seconds": self.seconds}
+
+    def restore(self, state: dict) -> None:
+        """The finished episodes of a checkpoint; the episodes that were running are dropped."""
+        self.returns, self.steps, self.seconds = list(state["returns"]), list(state["steps"]), list(state["seconds"])
+        self.recent.extend(self.returns[-self.recent.maxlen:])
 
 
 class PhaseTimer:
@@ -878,11 +965,22 @@ class Progress:
             self.bar.close()
 
 
+def make_eval_env(args: Args, run_dir: str) -> gym.Env:
+    """One env for evaluation; with --capture-video every episode is filmed into run_dir/videos-eval."""
+    if not args.capture_video:
+        return gym.make(args.env_id, max_episode_steps=args.max_episode_steps)
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    env = gym.make(args.env_id, max_episode_steps=args.max_episode_steps, render_mode="rgb_array")
+    return gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos-eval"), episode_trigger=lambda _: True)
+
+
 def evaluate(agent: Agent, obs_rms: RunningMeanStd | None, args: Args, device: torch.device,
-             writer: SummaryWriter) -> list[float]:
-    """Returns of `args.eval_episodes` deterministic episodes (the Gaussian's mean, clipped to the
-    env's bounds) on a fresh env seeded apart from training, logged as eval/episodic_return and printed."""
-    env = gym.make(args.env_id, max_episode_steps=args.max_episode_steps)
+             writer: SummaryWriter, run_dir: str, action_std: float) -> list[float]:
+    """Returns of `args.eval_episodes` episodes on a fresh env seeded apart from training, acting
+    with the Gaussian's mean (with --eval-stochastic a sample, at the scheduled `action_std` or the
+    learned std), clipped to the env's bounds; logged as eval/episodic_return and printed."""
+    env = make_eval_env(args, run_dir)
+    rng = np.random.default_rng(args.seed + 100_000)
     returns = []
     obs, _ = env.reset(seed=args.seed + 100_000)
     while len(returns) < args.eval_episodes:
@@ -890,7 +988,9 @@ def evaluate(agent: Agent, obs_rms: RunningMeanStd | None, args: Args, device: t
         while not done:
             x = obs_rms.normalize(obs[None]) if obs_rms is not None else obs[None].astype(np.float32)
             with torch.inference_mode():
-                action = agent.actor(torch.as_tensor(x, device=device))[0].cpu().numpy()
+                mean = agent.actor(torch.as_tensor(x, device=device))
+                action = (mean + agent.std(action_std) * torch.as_tensor(rng.standard_normal(mean.shape), dtype=mean.dtype)
+                          if args.eval_stochastic else mean)[0].cpu().numpy()
             action = np.clip(action, env.action_space.low, env.action_space.high)
             obs, reward, terminated, truncated, _ = env.step(action)
             episode_return += float(reward)
@@ -899,17 +999,61 @@ def evaluate(agent: Agent, obs_rms: RunningMeanStd | None, args: Args, device: t
         returns.append(episode_return)
         obs, _ = env.reset()
     env.close()
-    print(f"eval: mean return {np.mean(returns):.1f} +/- {np.std(returns):.1f} over {len(returns)} "
-          "deterministic (mean-action) episodes")
+    kind = f"sampled (std {action_std:g} or learned)" if args.eval_stochastic else "deterministic (mean-action)"
+    print(f"eval: mean return {np.mean(returns):.1f} +/- {np.std(returns):.1f} over {len(returns)} {kind} episodes")
     return returns
 
 
-def save_model(path: str, agent: Agent, obs_rms: RunningMeanStd | None) -> None:
+def save_model(path: str, agent: Agent, obs_rms: RunningMeanStd | None, args: Args, action_std: float) -> None:
     """The agent's weights and the observation statistics, all tensors and numbers, so that
-    `torch.load(path, weights_only=True)` reads it back without running code from the file."""
+    `torch.load(path, weights_only=True)` reads it back without running code from the file, with
+    what `load_model` checks: the script, the env, the width."""
     obs_stats = None if obs_rms is None else {
         "mean": torch.from_numpy(obs_rms.mean), "var": torch.from_numpy(obs_rms.var), "count": float(obs_rms.count)}
-    torch.save({"agent": agent.state_dict(), "obs_rms": obs_stats}, path)
+    torch.save({"script": SCRIPT, "env_id": args.env_id, "hidden_size": args.hidden_size, "agent": agent.state_dict(),
+                "obs_rms": obs_stats, "learn_std": agent.log_std is not None, "action_std": action_std}, path)
+
+
+def load_model(args: Args, obs_dim: int, n_outputs: int) -> tuple[Agent, RunningMeanStd | None, float]:
+    """The agent and observation statistics of the --load-model file; CheckpointError where the
+    file is another script's or another env's, or its weights do not fit."""
+    path = args.load_model
+    saved = read_file(path)
+    if not isinstance(saved, dict) or saved.get("script") != SCRIPT or "agent" not in saved:
+        raise CheckpointError(f"--load-model {path}: not a model saved by {SCRIPT} --save-model")
+    if saved["env_id"] != args.env_id:
+        raise CheckpointError(f"--load-model {path}: trained on {saved['env_id']}, not {args.env_id} "
+                              f"(pass its preset or --env-id {saved['env_id']})")
+    agent = Agent(obs_dim, n_outputs, int(saved["hidden_size"]), bool(saved["learn_std"]), 1.0)
+    try:
+        agent.load_state_dict(saved["agent"])
+    except RuntimeError as error:
+        raise CheckpointError(f"--load-model {path}: its weights do not fit the network "
+                              f"({str(error).splitlines()[-1].strip()})") from None
+    obs_rms = None
+    if saved["obs_rms"] is not None:
+        obs_rms = RunningMeanStd((obs_dim,))
+        obs_rms.mean, obs_rms.var = saved["obs_rms"]["mean"].numpy(), saved["obs_rms"]["var"].numpy()
+        obs_rms.count = saved["obs_rms"]["count"]
+    return agent, obs_rms, float(saved["action_std"])
+
+
+def evaluate_saved_model(args: Args) -> dict:
+    """--load-model: no training; evaluate the saved agent with its saved observation statistics,
+    write eval.json into a run folder of its own, and return what it holds."""
+    observation_space, action_space = check_env(args.env_id)
+    agent, obs_rms, action_std = load_model(args, int(np.prod(observation_space.shape)), int(np.prod(action_space.shape)))
+    args = dataclasses.replace(args, eval_episodes=args.eval_episodes or 10)
+    run_dir = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}-eval__{args.seed}__{int(time.time())}")
+    writer = SummaryWriter(run_dir)
+    returns = evaluate(agent, obs_rms, args, torch.device("cpu"), writer, run_dir, action_std)
+    writer.close()
+    result = {"run_dir": run_dir, "model": os.path.abspath(args.load_model), "env_id": args.env_id,
+              "deterministic": not args.eval_stochastic, "returns": returns, "mean": float(np.mean(returns)),
+              "std": float(np.std(returns))}
+    with open(os.path.join(run_dir, "eval.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    return result
 
 
 def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
@@ -949,17 +1093,168 @@ def mark_completed(run_dir: str, summary: dict) -> None:
     os.replace(partial, os.path.join(run_dir, "completed.json"))
 
 
+CHECKPOINT = "checkpoint.pt"
+# the flags a resumed run may change: its budgets, its outputs, its threads
+RESUMABLE = ("total_timesteps", "total_episodes", "checkpoint_frequency", "eval_episodes", "eval_stochastic",
+             "save_model", "capture_video", "torch_threads", "runs_dir", "resume")
+BY_EPISODE = ("charts/episodic_return_by_episode",)  # tags whose step is the episode's number
+
+
+class CheckpointError(ValueError):
+    """A checkpoint or saved model that cannot be read or does not fit the run; the message says why."""
+
+
+class Diverged(RuntimeError):
+    """A loss or a weight that is no longer finite; the message names the step and the last good checkpoint."""
+
+
+def read_file(path: str) -> dict:
+    """A checkpoint or a saved model, loaded without running code from the file: tensors and plain
+    values only (`weights_only`), so a tampered file is refused."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path} does not exist") from None
+    except Exception as error:  # truncated, corrupt, or holding objects other than tensors and plain values
+        lines = [line.strip() for line in str(error).splitlines() if line.strip()] or [type(error).__name__]
+        refusal = [line.split(" was not an allowed")[0] for line in lines if "WeightsUnpickler error" in line]
+        raise CheckpointError(f"{path} cannot be read ({(refusal or lines)[0]})") from None
+
+
+def write_checkpoint(run_dir: str, state: dict) -> str:
+    """`state` into run_dir/checkpoint.pt atomically (written beside it, then renamed over it); the
+    checkpoint before is kept as checkpoint.pt.previous, for one that a crash leaves unreadable."""
+    path = os.path.join(run_dir, CHECKPOINT)
+    torch.save(state, path + ".partial")
+    if os.path.exists(path):
+        os.replace(path, path + ".previous")
+    os.replace(path + ".partial", path)
+    return path
+
+
+def read_checkpoint(run_dir: str) -> tuple[dict, str]:
+    """The run folder's newest readable checkpoint and its path; an unreadable one is reported in
+    one line on stderr and the one before it taken."""
+    if not os.path.isdir(run_dir):
+        raise CheckpointError(f"--resume {run_dir}: no such run folder")
+    path = os.path.join(run_dir, CHECKPOINT)
+    candidates = [p for p in (path, path + ".previous") if os.path.exists(p)]
+    if not candidates:
+        raise CheckpointError(f"--resume {run_dir}: the run folder has no {CHECKPOINT} (see --checkpoint-frequency)")
+    for candidate in candidates:
+        try:
+            state = read_file(candidate)
+        except CheckpointError as error:
+            if candidate == candidates[-1]:
+                raise CheckpointError(f"{error}, and there is no checkpoint before it") from None
+            print(f"{SCRIPT}: {error}; using the checkpoint before it", file=sys.stderr)
+            continue
+        if not isinstance(state, dict) or state.get("script") != SCRIPT:
+            raise CheckpointError(f"{candidate} is not a checkpoint of {SCRIPT}")
+        return state, candidate
+
+
+def resumed_args(args: Args, saved: dict) -> Args:
+    """`args` for continuing a checkpoint's run, whose flags were `saved`: only RESUMABLE flags may
+    differ; any other difference raises ValueError naming the flag."""
+    for field in dataclasses.fields(Args):
+        value, before = getattr(args, field.name), saved.get(field.name, getattr(args, field.name))
+        if field.name not in RESUMABLE and value != before:
+            flag = f"--{field.name.replace('_', '-')}"
+            raise ValueError(f"{flag} is {value} but the checkpoint's run has {before}; a resumed run keeps "
+                             f"its flags except {', '.join('--' + n.replace('_', '-') for n in RESUMABLE if hasattr(args, n))}")
+    return args
+
+
+def random_streams(generators: dict[str, np.random.Generator]) -> dict:
+    """Every random stream's state as plain values: python's, torch's and the named numpy
+    generators' (numpy's global stream is seeded, but nothing draws from it)."""
+    return {"python": random.getstate(), "torch": torch.get_rng_state(),
+            **{name: generator.bit_generator.state for name, generator in generators.items()}}
+
+
+def restore_random_streams(states: dict, generators: dict[str, np.random.Generator]) -> None:
+    random.setstate(states["python"])
+    torch.set_rng_state(states["torch"])
+    for name, generator in generators.items():
+        generator.bit_generator.state = states[name]
+
+
+def keep_events_until(paths: list[str], writer: SummaryWriter, global_step: int, episodes: int) -> None:
+    """Copy the events of the run's old TensorBoard files `paths` up to the checkpoint (its global
+    step, or its episode count for BY_EPISODE tags; no evaluation) into `writer`'s new file, then
+    delete the old files: the resumed curves go on with nothing logged twice. Events that two
+    files share (a resume cut short between the copy and the deletion) are copied once."""
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+
+    seen = set()
+    for path in paths:
+        for data in RawEventFileLoader(path).Load():  # as written (the other loaders convert the values)
+            event = Event.FromString(data)
+            if not event.HasField("summary") or not event.summary.value:
+                continue  # the file's version record, which the new file has its own of
+            tag = event.summary.value[0].tag
+            limit = episodes if tag in BY_EPISODE else global_step
+            if event.step <= limit and not tag.startswith("eval/") and data not in seen:
+                seen.add(data)
+                writer.file_writer.add_event(event, walltime=event.wall_time)
+    writer.flush()
+    for path in paths:
+        os.remove(path)
+
+
+def check_finite(losses: dict[str, float], network: nn.Module, global_step: int, checkpoint: str | None) -> None:
+    """Raise Diverged where a loss or a weight of `network` is NaN or infinite."""
+    bad = [f"{name} {value}" for name, value in losses.items() if not math.isfinite(value)]
+    if not all(bool(torch.isfinite(p).all()) for p in network.parameters()):
+        bad.append("a weight that is not finite")
+    if bad:
+        raise Diverged(f"diverged at step {global_step} ({', '.join(bad)}); "
+                       f"the last good checkpoint is {checkpoint or 'none (see --checkpoint-frequency)'}")
+
+
+def save_checkpoint(run_dir: str, args: Args, global_step: int, updates: int, seconds: float, episodes: Episodes,
+                    agent: Agent, optimizer: torch.optim.Optimizer, rollout: Rollout,
+                    acting_weights: torch.Tensor | None, generators: dict) -> str:
+    """All that the loop needs to go on after this update: the agent, the optimizer, the weights
+    that act in the next rollout (--pipeline's, one update behind), the collector's statistics and
+    acting stream as of the rollout's end, every other random stream, the counters and the
+    finished episodes."""
+    collector = {"obs_mean": torch.from_numpy(rollout.obs_mean.copy()), "obs_var": torch.from_numpy(rollout.obs_var.copy()),
+                 "obs_count": float(rollout.obs_count[0]), "return_stats": rollout.return_stats.tolist(),
+                 "acting_rng": rng_state_from_words(rollout.acting_rng),
+                 "autoreset": (rollout.terminations[-1] | rollout.truncations[-1]).tolist()}
+    return write_checkpoint(run_dir, {
+        "script": SCRIPT, "args": dataclasses.asdict(args), "global_step": global_step, "updates": updates,
+        "seconds": seconds, "episodes": episodes.state(), "agent": agent.state_dict(),
+        "optimizer": optimizer.state_dict(), "acting_weights": acting_weights, "collector": collector,
+        "random_streams": random_streams(generators)})
+
+
 def main(args: Args) -> dict:
-    """Train; return the run's summary (see `run_summary`), with the trained agent under "objects"."""
+    """Train, or with --load-model only evaluate; return the run's summary (see `run_summary`),
+    with the trained agent under "objects"."""
     check_args(args)
+    if args.load_model:
+        return evaluate_saved_model(args)
     observation_space, action_space = check_env(args.env_id)
     check_vector_mode(args)
-    run_dir = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    restored, checkpoint_path = read_checkpoint(args.resume) if args.resume else (None, None)
+    if restored:
+        resumed_args(args, restored["args"])
+    run_dir = args.resume or os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    old_events = sorted(glob.glob(os.path.join(glob.escape(run_dir), "events.out.tfevents.*"))) if restored else []
     writer = SummaryWriter(run_dir)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
-    )
+    if restored:  # the curves go on from the checkpoint; the run is unfinished again until its new end
+        keep_events_until(old_events, writer, restored["global_step"], len(restored["episodes"]["returns"]))
+        if os.path.exists(os.path.join(run_dir, "completed.json")):
+            os.remove(os.path.join(run_dir, "completed.json"))
+    else:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+        )
 
     # --- set-up: seeding, the agent, and the source of rollouts (the envs, the numpy policy, the storage)
     random.seed(args.seed)
@@ -989,11 +1284,26 @@ def main(args: Args) -> dict:
     global_step = updates = 0
     progress = Progress(args.total_timesteps)
     timer = PhaseTimer("env", "act", "update")
-    interrupted, failure = False, None
+    interrupted, failure, diverged, checkpoint_seconds, sps_logged_at = False, None, False, 0.0, -1
     num_updates = -(-args.total_timesteps // args.update_timesteps)
-    source = (Pipeline if args.pipeline else Serial)(args, run_dir, agent, acting_seed, obs_dim, action_dim)
-    start_time = time.perf_counter()
+    start_time = time.perf_counter() - (restored["seconds"] if restored else 0.0)
     episodes = Episodes(args.num_envs, writer, start_time)
+    action_std = action_std_at(0, args.action_std_init, args.action_std_decay_rate, args.action_std_min,
+                               args.action_std_decay_freq)
+    if restored:
+        agent.load_state_dict(restored["agent"])
+        optimizer.load_state_dict(restored["optimizer"])
+        restore_random_streams(restored["random_streams"], {"minibatch": minibatch_rng})
+        episodes.restore(restored["episodes"])
+        global_step, updates = restored["global_step"], restored["updates"]
+        if obs_rms is not None:
+            state = restored["collector"]
+            obs_rms.mean, obs_rms.var, obs_rms.count = state["obs_mean"].numpy(), state["obs_var"].numpy(), state["obs_count"]
+        print(f"resuming {run_dir} at step {global_step}, update {updates}", file=sys.stderr)
+    # a resumed run's envs start new episodes; the interrupted ones are dropped
+    source = (Pipeline if args.pipeline else Serial)(args, run_dir, agent, acting_seed, obs_dim, action_dim, restored)
+    if restored:
+        source.publish(agent, updates)  # the weights of the checkpoint's last update act next
     try:
         while global_step < args.total_timesteps:
             if args.anneal_lr:
@@ -1002,7 +1312,7 @@ def main(args: Args) -> dict:
 
             # --- rollout: update_timesteps / num_envs vector steps with the numpy policy
             rollout = source.next_rollout()
-            global_step = episodes.record(rollout, global_step)
+            step_before, global_step = global_step, episodes.record(rollout, global_step)
             timer.add("env", rollout.phase_seconds[0])
             timer.add("act", rollout.phase_seconds[1])
             if obs_rms is not None:
@@ -1030,61 +1340,132 @@ def main(args: Args) -> dict:
                               explained_variance(rollout.values[rollout.real], returns[rollout.real]), global_step)
             timer.log(writer, global_step)
             progress.update(global_step, episodes.recent_mean(empty=0.0), sps)
-            updates += 1
+            sps_logged_at, updates = global_step, updates + 1
+            check_finite(stats, agent, global_step, checkpoint_path)
+
+            # --- checkpoint: every checkpoint_frequency env steps, and at the end
+            every = args.checkpoint_frequency
+            if every and (global_step >= args.total_timesteps or global_step // every > step_before // every):
+                started = time.perf_counter()
+                checkpoint_path = save_checkpoint(run_dir, args, global_step, updates, started - start_time, episodes,
+                                                  agent, optimizer, rollout, source.acting_weights(),
+                                                  {"minibatch": minibatch_rng})
+                checkpoint_seconds += time.perf_counter() - started
             source.publish(agent, updates)  # the rollout is read: the collector may refill it
     except KeyboardInterrupt:
         interrupted = True
         print(f"\ninterrupted at step {global_step}; closing the run", file=sys.stderr)
-    except CollectorFailed as error:
-        failure = str(error)
+    except (CollectorFailed, Diverged) as error:
+        failure, diverged = str(error), isinstance(error, Diverged)
         print(f"\n{failure}; stopping the run at step {global_step}", file=sys.stderr)
     finally:
         # --- teardown: whatever stopped the loop, the log and the model are kept
         sps = int(global_step / max(time.perf_counter() - start_time, 1e-9))
-        writer.add_scalar("charts/SPS", sps, global_step)
+        if sps_logged_at != global_step:  # once per step
+            writer.add_scalar("charts/SPS", sps, global_step)
         progress.close()
         source.close(interrupted or failure is not None)
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model") if args.save_model else None
-        if model_path:
-            save_model(model_path, agent, obs_rms)
+        if model_path and not diverged:  # a diverged agent is no model; its last checkpoint is
+            save_model(model_path, agent, obs_rms, args, action_std)
         writer.flush()
 
     stopped = interrupted or failure is not None
-    eval_returns = evaluate(agent, obs_rms, args, device, writer) if args.eval_episodes and not stopped else None
+    eval_returns = evaluate(agent, obs_rms, args, device, writer, run_dir, action_std) if args.eval_episodes and not stopped else None
     writer.close()
     summary = run_summary(run_dir, episodes, global_step, sps, start_time, updates=updates, interrupted=interrupted,
-                          failure=failure, model_path=model_path, eval_returns=eval_returns)
+                          failure=failure, model_path=model_path, eval_returns=eval_returns,
+                          checkpoint=checkpoint_path, checkpoint_seconds=checkpoint_seconds,
+                          resumed_at_step=restored["global_step"] if restored else None)
     if not stopped:
         mark_completed(run_dir, summary)
     return {**summary, "objects": {"agent": agent}}
 
 
 def cli(argv: list[str] | None = None) -> Args:
-    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr."""
+    """Parse `[PRESET] [--flag value ...]`; bad input ends the process with one line on stderr.
+    With --resume RUN_DIR and no preset, the flags default to those the checkpoint's run had."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    name = DEFAULT_PRESET
+    name = None
     if argv and not argv[0].startswith("-"):
         name = argv.pop(0)
         if name not in PRESETS:
             fail(f"unknown preset '{name}'; choose one of: {', '.join(PRESETS)}")
+    saved = None
+    if (resume_dir := flag_value(argv, "--resume")) is not None:
+        try:
+            saved = read_checkpoint(resume_dir)[0]["args"]
+        except CheckpointError as error:
+            fail(str(error))
+    names = {field.name for field in dataclasses.fields(Args)}
+    default = (PRESETS[name or DEFAULT_PRESET].args if name or saved is None
+               else Args(**{k: v for k, v in saved.items() if k in names}))
     listing = "\n".join(f"  {key:<27} {preset.description}" for key, preset in PRESETS.items())
+    this = f"preset '{name or DEFAULT_PRESET}'" if name or saved is None else "the checkpoint's run"
     description = (
-        f"PPO, continuous actions. Usage: ppo_continuous.py [PRESET] [FLAGS]; this is preset '{name}'.\n\n"
+        f"PPO, continuous actions. Usage: {SCRIPT} [PRESET] [FLAGS]; this is {this}.\n\n"
         f"Presets (default '{DEFAULT_PRESET}'):\n{listing}"
     )
-    args = tyro.cli(Args, default=PRESETS[name].args, args=argv, description=description, prog="ppo_continuous.py")
+    args = tyro.cli(Args, default=default, args=argv, description=description, prog=SCRIPT)
     try:
         check_args(args)
-        check_env(args.env_id)
+        observation_space, action_space = check_env(args.env_id)
         check_vector_mode(args)
+        check_runs_dir(args.runs_dir)
+        obs_dim, n_outputs = int(np.prod(observation_space.shape)), int(np.prod(action_space.shape))
+        # the rollouts (two with --pipeline) and the batch made of one; the networks with their gradients,
+        # Adam's moments and the acting copy
+        per_step = 2 * 4 * obs_dim + 8 * n_outputs + 80
+        check_memory((3 if args.pipeline else 2) * args.update_timesteps * per_step
+                     + 5 * 4 * 2 * args.hidden_size * (obs_dim + args.hidden_size + n_outputs + 3),
+                     "--update-timesteps and --hidden-size")
+        if saved is not None:
+            resumed_args(args, saved)
+        if args.load_model:
+            load_model(args, obs_dim, n_outputs)
     except ValueError as error:
         fail(str(error))
     return args
 
 
+def flag_value(argv: list[str], flag: str) -> str | None:
+    """The value given to `flag` in argv ('--flag value' or '--flag=value'), or None."""
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(flag + "="):
+            return arg.split("=", 1)[1]
+    return None
+
+
 def fail(message: str) -> None:
-    print(f"ppo_continuous.py: error: {message}", file=sys.stderr)
+    print(f"{SCRIPT}: error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def check_runs_dir(path: str) -> None:
+    """Raise ValueError unless run folders can be made under `path`."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except FileExistsError:
+        raise ValueError(f"--runs-dir {path} is a file, not a folder") from None
+    except OSError as error:
+        raise ValueError(f"--runs-dir {path}: cannot make the folder ({error.strerror})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"--runs-dir {path}: the folder is not writable")
+
+
+def check_memory(needed_bytes: int, flags: str) -> None:
+    """Raise ValueError where the storage that `flags` size would not fit in the memory this
+    machine has available (an estimate made before anything is allocated)."""
+    try:
+        with open("/proc/meminfo") as f:
+            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration):
+        available = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if needed_bytes > available:
+        raise ValueError(f"{flags} need about {needed_bytes / 2**30:.1f} GiB of memory; "
+                         f"this machine has {available / 2**30:.1f} GiB available")
 
 
 def check_args(args: Args) -> None:
@@ -1121,8 +1502,12 @@ def check_args(args: Args) -> None:
                          f"<= --action-std-init ({args.action_std_init})")
     if args.action_std_decay_rate < 0:
         raise ValueError(f"--action-std-decay-rate cannot be negative, got {args.action_std_decay_rate}")
-    if args.eval_episodes < 0:
-        raise ValueError("--eval-episodes cannot be negative")
+    if args.eval_episodes < 0 or args.checkpoint_frequency < 0:
+        raise ValueError("--eval-episodes and --checkpoint-frequency cannot be negative")
+    if not 0 <= args.seed < 2**31:
+        raise ValueError(f"--seed must lie in [0, 2**31), got {args.seed}")
+    if args.resume and args.load_model:
+        raise ValueError("--resume continues a training run: not with --load-model")
 
 
 def check_env(env_id: str) -> tuple[gym.Space, gym.Space]:
@@ -1159,7 +1544,11 @@ def check_vector_mode(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    summary = main(cli())
+    args = cli()
+    summary = main(args)
+    if args.load_model:
+        print(f"returns written to {os.path.join(summary['run_dir'], 'eval.json')}")
+        sys.exit(0)
     print(f"run folder: {summary['run_dir']}")
     print(f"episodes {summary['episodes']}, steps {summary['global_step']}, SPS {summary['sps']}")
     print(f"mean return of the last 100 episodes {summary['mean_recent_return']:.1f}; best 100-episode mean "

@@ -190,6 +190,19 @@ def run_from_shell(name: str, *argv: str, timeout: float = 120) -> subprocess.Co
     )
 
 
+# bad input that every script refuses in one line, before anything starts
+COMMON_BAD_INPUTS = [
+    (["--seed", "-1"], "--seed must lie in [0, 2**31), got -1"),
+    (["--runs-dir", "/proc/nope"], "--runs-dir /proc/nope: cannot make the folder"),
+    (["--runs-dir", __file__], f"--runs-dir {__file__} is a file, not a folder"),
+    (["--checkpoint-frequency", "-1"], "--checkpoint-frequency cannot be negative"),
+    (["--resume", "/no/such/run"], "--resume /no/such/run: no such run folder"),
+    (["--resume", os.path.dirname(__file__)], "the run folder has no checkpoint.pt"),
+    (["--load-model", "/no/such.cleanrl_model"], "/no/such.cleanrl_model does not exist"),
+    (["--eval-episodes", "-1"], "cannot be negative"),
+]
+
+
 def assert_cli_error(script, argv: list[str], message: str, capsys) -> None:
     """`script.cli(argv)` exits with status 2 and exactly one line on stderr that holds `message`."""
     with pytest.raises(SystemExit) as exit_info:
@@ -346,6 +359,65 @@ def assert_curves_continue(run_dir: str, episodes: int) -> None:
             assert all(a < b for a, b in zip(steps, steps[1:])), (tag, steps)
     assert len(events.Scalars("charts/episodic_return")) == episodes
     assert len(events.Tensors("hyperparameters/text_summary")) == 1
+
+
+def assert_resume_goes_on_as_the_uninterrupted_run(script, make_args, runs_dir, total: int, checkpoint_at: int,
+                                                   model_key: str, exact: bool) -> None:
+    """Run `total` steps at once, and `checkpoint_at` steps then resumed up to `total`
+    (`make_args(runs_dir, *flags)` builds the args of a ChoiceEnv run). Where `exact` (an episode ended, or the
+    envs had just reset, at the checkpoint), the resumed run is the uninterrupted one: the same
+    returns and the same weights. Otherwise the episodes finished by the checkpoint are kept and
+    the interrupted ones dropped. Either way the curves continue and the run is marked done."""
+    whole = script.main(make_args(runs_dir / "whole"))
+    first = script.main(make_args(runs_dir / "part", "--total-timesteps", str(checkpoint_at)))
+    state, path = script.read_checkpoint(first["run_dir"])
+    assert state["global_step"] == first["global_step"] >= checkpoint_at and path.endswith("checkpoint.pt")
+    rest = script.main(make_args(runs_dir / "part", "--resume", first["run_dir"]))
+    assert rest["run_dir"] == first["run_dir"] and rest["resumed_at_step"] == first["global_step"]
+    assert rest["global_step"] == whole["global_step"] >= total
+    if exact:
+        assert rest["episode_returns"] == whole["episode_returns"]
+        for a, b in zip(rest["objects"][model_key].parameters(), whole["objects"][model_key].parameters()):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    else:  # the first episodes that end after the resume are whole new ones, in every env at once
+        assert rest["episode_returns"][:first["episodes"]] == first["episode_returns"]
+        num_envs = make_args(runs_dir / "whole").num_envs
+        assert rest["episode_steps"][first["episodes"]] == first["global_step"] + ChoiceEnv.LENGTH * num_envs
+    assert_curves_continue(rest["run_dir"], rest["episodes"])
+    assert_marked_completed(rest)
+
+
+def assert_a_killed_run_resumes(name: str, argv: list[str], runs_dir, total: int) -> None:
+    """SIGKILL a run after its first checkpoint and resume it from the shell: it ends at `total`
+    steps, marked done, with its curves continuing."""
+    run_dir = kill_after_first_checkpoint(name, argv, runs_dir)
+    result = run_from_shell(name, *argv, "--resume", run_dir, "--runs-dir", str(runs_dir), timeout=300)
+    assert result.returncode == 0, result.stderr
+    with open(os.path.join(run_dir, "completed.json")) as f:
+        summary = json.load(f)
+    assert summary["global_step"] >= total and summary["resumed_at_step"] < total
+    assert_curves_continue(run_dir, summary["episodes"])
+
+
+def assert_a_bad_checkpoint_falls_back_or_is_refused(script, make_args, runs_dir, capsys) -> None:
+    """A truncated checkpoint is reported in one line and the one before it used; a tampered one
+    (a pickled call) is refused without running it."""
+    first = script.main(make_args(runs_dir))
+    path = os.path.join(first["run_dir"], "checkpoint.pt")
+    assert os.path.exists(path + ".previous"), "make_args must give a run of two checkpoints or more"
+    capsys.readouterr()
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) // 2)
+    state, used = script.read_checkpoint(first["run_dir"])
+    assert used == path + ".previous" and state["global_step"] < first["global_step"]
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    prog = os.path.basename(script.__file__)
+    assert line.startswith(f"{prog}: {path} cannot be read (") and line.endswith("using the checkpoint before it")
+    marker = runs_dir / "code-ran"
+    torch.save({"script": prog, "payload": RunsCode(str(marker))}, path + ".previous")
+    with pytest.raises(script.CheckpointError, match="cannot be read .*no checkpoint before it"):
+        script.read_checkpoint(first["run_dir"])
+    assert not marker.exists()
 
 
 def assert_marked_completed(summary: dict) -> None:

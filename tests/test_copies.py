@@ -9,10 +9,14 @@ import pytest
 
 IN_ALL_THREE = ["Preset", "make_env", "make_vector_env", "EnvPoolVectorEnv", "best_recent_mean", "PhaseTimer",
                 "close_envs", "run_summary", "mark_completed", "check_vector_mode", "shared_zeros", "write_weights",
-                "read_weights", "die_with_parent"]
+                "read_weights", "die_with_parent", "CheckpointError", "Diverged", "read_file", "write_checkpoint",
+                "read_checkpoint", "resumed_args", "random_streams", "restore_random_streams", "keep_events_until",
+                "check_finite", "make_eval_env", "flag_value", "fail", "check_runs_dir", "check_memory"]
 IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "RunningMeanStd", "cut_value_weights", "discounted_returns",
                "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "explained_variance",
-               "Episodes", "Progress", "save_model", "named", "CollectorFailed", "run_collector"]
+               "Episodes", "Progress", "named", "CollectorFailed", "run_collector", "rng_to_words",
+               "rng_state_from_words", "save_checkpoint"]
+CONSTANTS = ["CHECKPOINT", "RESUMABLE", "BY_EPISODE"]
 
 
 @pytest.mark.parametrize("name", IN_ALL_THREE)
@@ -24,3 +28,8 @@ def test_copies_in_all_three_scripts_are_the_same(ddqn, ppo, ppo_continuous, nam
 @pytest.mark.parametrize("name", IN_BOTH_PPO)
 def test_copies_in_the_two_ppo_scripts_are_the_same(ppo, ppo_continuous, name):
     assert inspect.getsource(getattr(ppo, name)) == inspect.getsource(getattr(ppo_continuous, name))
+
+
+@pytest.mark.parametrize("name", CONSTANTS)
+def test_shared_constants_are_the_same(ddqn, ppo, ppo_continuous, name):
+    assert getattr(ddqn, name) == getattr(ppo, name) == getattr(ppo_continuous, name)

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import (CHOICE_ENV_ID, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
-                     assert_a_killed_learner_takes_its_workers, assert_a_killed_worker_stops_the_run,
-                     assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error,
-                     assert_curves_continue, assert_gone, assert_marked_completed, assert_presets_are_valid,
-                     assert_seed_determines_run, assert_time_shares, descendants, interrupt_run,
-                     kill_after_first_checkpoint, RunsCode, read_events, run_from_shell, scalar_tags, shared_memory_entries,
-                     text_tags)
+from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
+                     assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
+                     assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run,
+                     assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error, assert_gone,
+                     assert_marked_completed, assert_presets_are_valid, assert_resume_goes_on_as_the_uninterrupted_run,
+                     assert_seed_determines_run, assert_time_shares, descendants, interrupt_run, read_events,
+                     run_from_shell, scalar_tags, shared_memory_entries, text_tags)
 
 TAGS = {
     "charts/episodic_return",
@@ -268,20 +268,13 @@ BAD_INPUTS = [
     (["--num-envs", "0"], "--num-envs must be at least 1"),
     (["--learning-rate", "0"], "--learning-rate must be positive"),
     (["--gamma", "1.5"], "--gamma must lie in [0, 1]"),
-    (["--seed", "-1"], "--seed must lie in [0, 2**31), got -1"),
     # 48 bytes per CartPole transition (two observations of 4 float32, an int64 action, two float32)
     (["--buffer-size", "100000000000"], "--buffer-size and --hidden-size need about 4470.3 GiB of memory"),
     (["--hidden-size", "10000000000"], "--buffer-size and --hidden-size need about"),
-    (["--runs-dir", "/proc/nope"], "--runs-dir /proc/nope: cannot make the folder"),
-    (["--runs-dir", __file__], f"--runs-dir {__file__} is a file, not a folder"),
-    (["--checkpoint-frequency", "-1"], "--checkpoint-frequency cannot be negative"),
-    (["--resume", "/no/such/run"], "--resume /no/such/run: no such run folder"),
-    (["--resume", os.path.dirname(__file__)], "the run folder has no checkpoint.pt"),
-    (["--load-model", "/no/such.cleanrl_model"], "/no/such.cleanrl_model does not exist"),
     (["--end-e", "0.5", "--start-e", "0.4"], "--end-e (0.5) cannot exceed --start-e (0.4)"),
     (["--num-envs", "8", "--buffer-size", "4", "--batch-size", "4"], "--num-envs (8) cannot exceed --buffer-size (4)"),
     (["--learning-starts", "-1"], "cannot be negative"),
-    (["--eval-episodes", "-1"], "cannot be negative"),
+    *COMMON_BAD_INPUTS,
 ]
 
 
@@ -380,22 +373,10 @@ def choice_args(ddqn, runs_dir, *flags):
                      "--target-network-frequency", "6", "--epsilon-decay", "0.7", *flags])
 
 
-@pytest.mark.parametrize("checkpoint_at", [20, 22], ids=["after-an-episode", "mid-episode"])
-def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ddqn, tmp_path, checkpoint_at):
-    whole = ddqn.main(choice_args(ddqn, tmp_path / "whole"))
-    first = ddqn.main(choice_args(ddqn, tmp_path / "part", "--total-timesteps", str(checkpoint_at)))
-    state, path = ddqn.read_checkpoint(first["run_dir"])
-    assert state["global_step"] == checkpoint_at and path.endswith("checkpoint.pt")
-    rest = ddqn.main(choice_args(ddqn, tmp_path / "part", "--resume", first["run_dir"]))
-    assert rest["run_dir"] == first["run_dir"] and rest["global_step"] == 40 and rest["resumed_at_step"] == checkpoint_at
-    if checkpoint_at == 20:  # an episode had just ended: nothing is dropped, and the run is the same run
-        assert rest["episode_returns"] == whole["episode_returns"]
-        for a, b in zip(rest["objects"]["q_network"].parameters(), whole["objects"]["q_network"].parameters()):
-            torch.testing.assert_close(a, b, rtol=0, atol=0)
-    else:  # the episode running at the checkpoint is dropped: 4 finished by step 22, 3 more from 23 to 40
-        assert rest["episode_returns"][:4] == first["episode_returns"] and rest["episodes"] == 7
-    assert_curves_continue(rest["run_dir"], rest["episodes"])
-    assert_marked_completed(rest)
+@pytest.mark.parametrize("checkpoint_at, exact", [(20, True), (22, False)], ids=["after-an-episode", "mid-episode"])
+def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ddqn, tmp_path, checkpoint_at, exact):
+    assert_resume_goes_on_as_the_uninterrupted_run(ddqn, lambda runs_dir, *flags: choice_args(ddqn, runs_dir, *flags),
+                                                   tmp_path, 40, checkpoint_at, "q_network", exact)
 
 
 def test_the_restored_replay_memory_equals_the_saved_one(ddqn, tmp_path):
@@ -408,24 +389,9 @@ def test_the_restored_replay_memory_equals_the_saved_one(ddqn, tmp_path):
     assert restored.rng.bit_generator.state == saved.rng.bit_generator.state
 
 
-def test_a_truncated_checkpoint_falls_back_to_the_one_before(ddqn, tmp_path, capsys):
-    first = ddqn.main(choice_args(ddqn, tmp_path, "--checkpoint-frequency", "10"))
-    path = os.path.join(first["run_dir"], "checkpoint.pt")
-    with open(path, "r+b") as f:
-        f.truncate(os.path.getsize(path) // 2)
-    state, used = ddqn.read_checkpoint(first["run_dir"])
-    assert used == path + ".previous" and state["global_step"] == 40 - 10
-    (line,) = capsys.readouterr().err.strip().splitlines()
-    assert line.startswith(f"ddqn.py: {path} cannot be read (") and line.endswith("using the checkpoint before it")
-
-
-def test_a_tampered_checkpoint_is_refused_without_running_it(ddqn, tmp_path, capsys):
-    first = ddqn.main(choice_args(ddqn, tmp_path))
-    marker = tmp_path / "code-ran"
-    torch.save({"script": "ddqn.py", "payload": RunsCode(str(marker))}, os.path.join(first["run_dir"], "checkpoint.pt"))
-    with pytest.raises(ddqn.CheckpointError, match="cannot be read .*no checkpoint before it"):
-        ddqn.read_checkpoint(first["run_dir"])
-    assert not marker.exists()
+def test_a_bad_checkpoint_falls_back_or_is_refused(ddqn, tmp_path, capsys):
+    assert_a_bad_checkpoint_falls_back_or_is_refused(
+        ddqn, lambda runs_dir: choice_args(ddqn, runs_dir, "--checkpoint-frequency", "10"), tmp_path, capsys)
 
 
 def test_resuming_with_other_flags_names_the_flag(ddqn, tmp_path, capsys):
@@ -438,14 +404,8 @@ def test_resuming_with_other_flags_names_the_flag(ddqn, tmp_path, capsys):
 
 
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
-    argv = ["cartpole", "--total-timesteps", "6000", "--checkpoint-frequency", "1000"]
-    run_dir = kill_after_first_checkpoint("ddqn", argv, tmp_path)
-    result = run_from_shell("ddqn", *argv, "--resume", run_dir, "--runs-dir", str(tmp_path))
-    assert result.returncode == 0, result.stderr
-    with open(os.path.join(run_dir, "completed.json")) as f:
-        summary = json.load(f)
-    assert summary["global_step"] == 6000 and summary["resumed_at_step"] % 1000 == 0
-    assert_curves_continue(run_dir, summary["episodes"])
+    assert_a_killed_run_resumes("ddqn", ["cartpole", "--total-timesteps", "6000", "--checkpoint-frequency", "1000"],
+                                tmp_path, 6000)
 
 
 def test_an_infinite_reward_stops_the_run_naming_the_step(ddqn, tmp_path, capsys):

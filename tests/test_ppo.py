@@ -2,14 +2,17 @@
 rollout on a hand-countable environment, the CLI, the TensorBoard file and one learning run."""
 
 import dataclasses
+import json
 import os
 
 import numpy as np
 import pytest
 import torch
 
-from helpers import (COUNTING_ENV_ID, FAILING_ENV_ID, assert_a_killed_learner_takes_its_workers,
-                     assert_a_killed_worker_stops_the_run, assert_bars_below_every_measured_seed,
+from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
+                     assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
+                     assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run,
+                     assert_bars_below_every_measured_seed, assert_resume_goes_on_as_the_uninterrupted_run,
                      assert_cartpole_learned, assert_cli_error, assert_gone, assert_marked_completed,
                      assert_pipeline_hands_over_serial_rollouts, assert_presets_are_valid, assert_seed_determines_run,
                      assert_time_shares, descendants, hand_built_rollout, interrupt_run, read_events, scalar_tags,
@@ -246,6 +249,12 @@ BAD_INPUTS = [
     (["--gae-lambda", "1.5"], "--gae-lambda must lie in [0, 1]"),
     (["--clip-coef", "0"], "--clip-coef must be positive"),
     (["--bootstrap-truncated"], "--bootstrap-truncated needs --gae-lambda"),
+    (["--ent-coef", "-0.1"], "--ent-coef and --vf-coef cannot be negative"),
+    (["--vf-coef", "-1"], "--ent-coef and --vf-coef cannot be negative"),
+    (["--max-grad-norm", "0"], "--max-grad-norm must be positive"),
+    (["--target-kl", "0"], "--target-kl must be positive"),
+    (["--update-timesteps", "100000000000"], "--update-timesteps and --hidden-size need about"),
+    *COMMON_BAD_INPUTS,
 ]
 
 
@@ -294,6 +303,74 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     assert {"charts/episodic_return", "losses/policy_loss"} <= scalar_tags(run_dir)
     assert os.path.exists(os.path.join(run_dir, "ppo-cartpole.cleanrl_model"))
     assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
+
+
+# --- saved models, checkpoints, resuming, divergence -------------------------------------------
+
+
+def choice_args(ppo, runs_dir, *flags):
+    """ChoiceEnv (returns that depend on every random draw) in 2 envs, with normalised observations
+    and rewards, so that their statistics must be restored too."""
+    return ppo.cli(["cartpole", "--env-id", CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "60",
+                    "--max-episode-steps", "5", "--num-envs", "2", "--update-timesteps", "12", "--update-epochs", "2",
+                    "--num-minibatches", "2", "--gae-lambda", "0.95", "--norm-obs", "--norm-reward", *flags])
+
+
+# 12 steps per update: an update ends as the envs reset; 10: as their episodes end; 16: in the middle
+RESUME_CASES = [(12, 30, True, False), (12, 30, True, True), (10, 10, True, False), (16, 14, False, False)]
+
+
+@pytest.mark.parametrize("update_timesteps, checkpoint_at, exact, pipeline", RESUME_CASES,
+                         ids=["after-a-reset", "after-a-reset-pipelined", "after-an-episode", "mid-episode"])
+def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo, tmp_path, update_timesteps, checkpoint_at, exact,
+                                                        pipeline):
+    extra = ["--update-timesteps", str(update_timesteps), "--pipeline" if pipeline else "--no-pipeline"]
+    assert_resume_goes_on_as_the_uninterrupted_run(ppo, lambda runs_dir, *flags: choice_args(ppo, runs_dir, *extra, *flags),
+                                                   tmp_path, 60, checkpoint_at, "agent", exact)
+
+
+def test_a_bad_checkpoint_falls_back_or_is_refused(ppo, tmp_path, capsys):
+    assert_a_bad_checkpoint_falls_back_or_is_refused(
+        ppo, lambda runs_dir: choice_args(ppo, runs_dir, "--checkpoint-frequency", "24"), tmp_path, capsys)
+
+
+@pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
+def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, pipeline):
+    argv = ["cartpole", "--total-timesteps", "20000", "--update-timesteps", "1000", "--checkpoint-frequency", "3000",
+            "--pipeline" if pipeline else "--no-pipeline"]
+    assert_a_killed_run_resumes("ppo", argv, tmp_path, 20000)
+
+
+def test_a_saved_model_evaluates_with_its_saved_statistics(ppo, tmp_path):
+    trained = ppo.main(short_args(ppo, tmp_path, "--norm-obs", "--save-model", "--eval-episodes", "3"))
+    assert ppo.read_file(trained["model_path"])["obs_rms"]["count"] > 1000
+    evaluated = ppo.main(short_args(ppo, tmp_path / "eval", "--norm-obs", "--load-model", trained["model_path"],
+                                    "--eval-episodes", "3"))
+    assert evaluated["returns"] == trained["eval_returns"] and evaluated["deterministic"]
+    with open(os.path.join(evaluated["run_dir"], "eval.json")) as f:
+        assert json.load(f)["returns"] == trained["eval_returns"]
+    sampled = ppo.main(short_args(ppo, tmp_path / "sampled", "--load-model", trained["model_path"],
+                                  "--eval-episodes", "3", "--eval-stochastic"))
+    assert not sampled["deterministic"] and sampled["returns"] != trained["eval_returns"]
+
+
+def test_a_model_of_another_env_or_script_is_refused_in_one_line(ppo, ppo_continuous, tmp_path, capsys):
+    model = ppo.main(short_args(ppo, tmp_path, "--save-model", "--total-timesteps", "100"))["model_path"]
+    assert_cli_error(ppo, ["lunarlander", "--load-model", model], "trained on CartPole-v1, not LunarLander-v3", capsys)
+    assert_cli_error(ppo_continuous, ["--env-id", "Pendulum-v1", "--load-model", model],
+                     "not a model saved by ppo_continuous.py --save-model", capsys)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered")
+def test_an_infinite_reward_stops_the_run_naming_the_step(ppo, tmp_path):
+    summary = ppo.main(choice_args(ppo, tmp_path, "--env-id", INFINITE_REWARD_ENV_ID, "--total-timesteps", "2000",
+                                   "--checkpoint-frequency", "100", "--save-model", "--no-norm-reward"))
+    assert summary["failure"].startswith("diverged at step ") and "the last good checkpoint is " in summary["failure"]
+    state, _ = ppo.read_checkpoint(summary["run_dir"])
+    # each of the 2 envs pays infinity from its 201st step, global step 400
+    assert state["global_step"] <= 400 and all(torch.isfinite(v).all() for v in state["agent"].values())
+    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
+    assert not os.path.exists(summary["model_path"])  # a diverged agent is not saved
 
 
 # --- --pipeline: a collector process beside the learner -------------------------------------------

@@ -3,13 +3,15 @@ and short runs. The returns, advantages and loss are the same functions as in pp
 in test_ppo.py; here they are checked to agree."""
 
 import dataclasses
+import json
 import os
 
 import numpy as np
 import pytest
 import torch
 
-from helpers import (assert_cli_error, assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
+from helpers import (COMMON_BAD_INPUTS, CONTINUOUS_CHOICE_ENV_ID, assert_a_killed_run_resumes,
+                     assert_resume_goes_on_as_the_uninterrupted_run, assert_cli_error, assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
                      assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
                      hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
 
@@ -151,6 +153,8 @@ BAD_INPUTS = [
     (["--num-envs", "7"], "--num-envs (7) must divide --update-timesteps (6000)"),
     (["--num-minibatches", "7"], "--num-minibatches (7) must divide --update-timesteps (6000)"),
     (["--update-epochs", "0"], "--update-epochs must be at least 1"),
+    (["--hidden-size", "1000000"], "--update-timesteps and --hidden-size need about"),
+    *COMMON_BAD_INPUTS,
 ]
 
 
@@ -219,6 +223,53 @@ def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo_continuous, tmp_pa
     assert_time_shares(summary["run_dir"], overlapping=True)
     assert_marked_completed(summary)
     assert_gone(descendants(os.getpid()))
+
+
+# --- saved models, checkpoints, resuming -------------------------------------------------------
+
+
+def choice_args(ppo_continuous, runs_dir, *flags):
+    """ChoiceEnv with a continuous action (returns that depend on every random draw) in 2 envs,
+    updates of 12 steps that end as the envs reset, normalised observations and rewards, and a
+    std schedule that moves."""
+    return ppo_continuous.cli([
+        "--env-id", CONTINUOUS_CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "60",
+        "--max-episode-steps", "5", "--num-envs", "2", "--update-timesteps", "12", "--update-epochs", "2",
+        "--num-minibatches", "2", "--gae-lambda", "0.95", "--norm-obs", "--norm-reward", "--action-std-decay-freq", "20",
+        *flags])
+
+
+@pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
+def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo_continuous, tmp_path, pipeline):
+    extra = ["--pipeline" if pipeline else "--no-pipeline"]
+    assert_resume_goes_on_as_the_uninterrupted_run(
+        ppo_continuous, lambda runs_dir, *flags: choice_args(ppo_continuous, runs_dir, *extra, *flags), tmp_path, 60, 30,
+        "agent", exact=True)
+
+
+def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
+    argv = ["--env-id", "Pendulum-v1", "--max-episode-steps", "200", "--update-timesteps", "800", "--total-timesteps",
+            "12000", "--checkpoint-frequency", "1600"]
+    assert_a_killed_run_resumes("ppo_continuous", argv, tmp_path, 12000)
+
+
+@pytest.mark.parametrize("learn_std", [False, True], ids=["scheduled-std", "learned-std"])
+def test_a_saved_model_evaluates_with_its_saved_statistics(ppo_continuous, tmp_path, learn_std):
+    std_flag = "--learn-std" if learn_std else "--no-learn-std"
+    trained = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--norm-obs", std_flag, "--save-model",
+                                                "--eval-episodes", "2"))
+    flags = ["--norm-obs", std_flag, "--load-model", trained["model_path"], "--eval-episodes", "2"]
+    evaluated = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path / "eval", *flags))
+    assert evaluated["returns"] == trained["eval_returns"] and evaluated["deterministic"]
+    with open(os.path.join(evaluated["run_dir"], "eval.json")) as f:
+        assert json.load(f)["returns"] == trained["eval_returns"]
+    sampled = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path / "sampled", *flags, "--eval-stochastic"))
+    assert not sampled["deterministic"] and sampled["returns"] != trained["eval_returns"]
+
+
+def test_a_model_of_another_env_is_refused_in_one_line(ppo_continuous, tmp_path, capsys):
+    model = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--save-model"))["model_path"]
+    assert_cli_error(ppo_continuous, ["--load-model", model], "trained on Pendulum-v1, not BipedalWalker-v3", capsys)
 
 
 def test_ctrl_c_keeps_the_log(tmp_path):
