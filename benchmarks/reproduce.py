@@ -8,8 +8,9 @@ single-file script with its own flags, `--workers` at a time, on this machine or
 
 A run goes to <runs-root>/<sweep>/<script>/<preset>/seed-<k>/: the script's TensorBoard run
 folder and log.txt, its stdout and stderr. The scripts write completed.json into their run
-folder when they finish, so running the same command again skips finished runs and re-runs
-interrupted or failed ones. Failures are listed at the end with their logs' last lines.
+folder when they finish, so running the same command again skips finished runs, resumes an
+interrupted or killed run from the last checkpoint it wrote (--resume), and re-runs from the
+start one that left no checkpoint. Failures are listed at the end with their logs' last lines.
 `python benchmarks/plot.py --sweeps <sweep>` then draws the study's figures and table.
 """
 
@@ -80,6 +81,7 @@ class Job:
     seed: int
     job_dir: str
     argv: list[str]
+    resume: str | None = None  # the run folder (under job_dir) of an interrupted run to resume
 
     @property
     def name(self) -> str:
@@ -121,6 +123,25 @@ def check_flags(module, script: str, preset: str, extra: list[str]) -> None:
             raise ValueError(f"{script}.py {preset} rejects --extra='{shlex.join(extra)}' (its message is above)") from None
 
 
+def resumable_run(job_dir: str) -> str | None:
+    """The newest run folder under job_dir that holds a checkpoint (its name), or None."""
+    found = glob.glob(os.path.join(glob.escape(job_dir), "*", "checkpoint.pt*"))
+    folders = sorted({os.path.basename(os.path.dirname(path)) for path in found if not path.endswith(".partial")})
+    return folders[-1] if folders else None
+
+
+def prepare(job: Job) -> None:
+    """Before a job runs again: keep the interrupted run it can resume (and its log), clear the rest,
+    which would mix with the new run."""
+    job.resume = resumable_run(job.job_dir)
+    if job.resume is None:
+        shutil.rmtree(job.job_dir, ignore_errors=True)
+        return
+    for name in os.listdir(job.job_dir):
+        if name not in (job.resume, LOG_FILE):
+            shutil.rmtree(os.path.join(job.job_dir, name), ignore_errors=True)
+
+
 def completed_runs(job_dir: str) -> list[str]:
     """The run folders under job_dir that their script marked finished."""
     return sorted(os.path.dirname(p) for p in glob.glob(os.path.join(glob.escape(job_dir), "*", "completed.json")))
@@ -129,13 +150,15 @@ def completed_runs(job_dir: str) -> list[str]:
 _children: set[subprocess.Popen] = set()  # the runs in progress, to interrupt them on Ctrl-C
 
 
-def run_script(script_path: str, argv: list[str], job_dir: str) -> tuple[int, float]:
-    """Run one script into job_dir (its run folder and log.txt); return the exit code and seconds."""
+def run_script(script_path: str, argv: list[str], job_dir: str, resume: str | None = None) -> tuple[int, float]:
+    """Run one script into job_dir (its run folder and log.txt), or resume its run folder `resume`
+    there (the log goes on); return the exit code and seconds."""
     os.makedirs(job_dir, exist_ok=True)
     start = time.perf_counter()
-    with open(os.path.join(job_dir, LOG_FILE), "w") as log:
+    resuming = ["--resume", os.path.join(job_dir, resume)] if resume else []
+    with open(os.path.join(job_dir, LOG_FILE), "a" if resume else "w") as log:
         process = subprocess.Popen(
-            [sys.executable, script_path, *argv, "--runs-dir", job_dir],
+            [sys.executable, script_path, *argv, "--runs-dir", job_dir, *resuming],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env={**os.environ, **ONE_THREAD_ENV},
         )
         _children.add(process)
@@ -163,7 +186,8 @@ class LocalBackend:
         self.slots = config.workers
 
     def submit(self, job: Job) -> concurrent.futures.Future:
-        return self.pool.submit(run_script, os.path.join(self.scripts_dir, f"{job.script}.py"), job.argv, job.job_dir)
+        return self.pool.submit(run_script, os.path.join(self.scripts_dir, f"{job.script}.py"), job.argv, job.job_dir,
+                                job.resume)
 
     def wait(self, pending: list, timeout: float) -> list:
         done, _ = concurrent.futures.wait(pending, timeout=timeout, return_when=concurrent.futures.FIRST_COMPLETED)
@@ -179,18 +203,31 @@ class LocalBackend:
         self.pool.shutdown(wait=True, cancel_futures=cancel)
 
 
+def loopback_only() -> None:
+    """Have a Ray instance started here listen on 127.0.0.1 alone: Ray's endpoints have no
+    authentication, and by default they listen on every interface. Ray reads this switch when it
+    is imported, so where it was imported already the same switch is set on it too."""
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # Ray's switch between a single machine and a cluster
+    if "ray" in sys.modules:
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False
+
+
 class RayBackend:
     """One Ray task per run. The task ships the single-file script's source and returns the run's
     files, so the machines of a cluster need the same packages but no shared disk."""
 
     def __init__(self, config: Config):
+        if not config.ray_address:
+            loopback_only()
         import ray
 
         self.ray = ray
         if __name__ != "__main__":  # imported (by the tests, say): workers cannot import this module
             ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-        ray.init(address=config.ray_address, include_dashboard=False, log_to_driver=False,
-                 **({} if config.ray_address else {"num_cpus": config.workers}))
+        local = {} if config.ray_address else {"num_cpus": config.workers, "_node_ip_address": "127.0.0.1"}
+        ray.init(address=config.ray_address, include_dashboard=False, log_to_driver=False, **local)
         self.slots = int(ray.cluster_resources().get("CPU", config.workers))
         self.scripts_dir = config.scripts_dir
         self.task = ray.remote(num_cpus=1, max_retries=0)(run_shipped)
@@ -199,7 +236,7 @@ class RayBackend:
     def submit(self, job: Job):
         with open(os.path.join(self.scripts_dir, f"{job.script}.py")) as f:
             source = f.read()
-        ref = self.task.remote(f"{job.script}.py", source, job.argv)
+        ref = self.task.remote(f"{job.script}.py", source, job.argv, job.resume, job_files(job))
         self.jobs[ref] = job
         return ref
 
@@ -216,6 +253,7 @@ class RayBackend:
             with open(os.path.join(job.job_dir, LOG_FILE), "w") as f:
                 f.write(f"Ray task failed: {error}\n")
             return 1, 0.0
+        shutil.rmtree(job.job_dir, ignore_errors=True)  # the task returns the whole job folder, as it left it
         for relative, data in files.items():
             path = os.path.join(job.job_dir, relative)
             os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -227,9 +265,23 @@ class RayBackend:
         self.ray.shutdown()
 
 
-def run_shipped(script_file: str, source: str, argv: list[str]) -> tuple[int, float, dict[str, bytes]]:
-    """A Ray task: run a script from its source in a scratch folder; return the exit code, the
-    seconds and every file the run wrote, by path relative to its job folder."""
+def job_files(job: Job) -> dict[str, bytes]:
+    """The files of the run a job resumes (and its log), by path relative to the job folder."""
+    files = {}
+    if job.resume:
+        for folder, _, names in os.walk(job.job_dir):
+            for name in names:
+                path = os.path.join(folder, name)
+                with open(path, "rb") as f:
+                    files[os.path.relpath(path, job.job_dir)] = f.read()
+    return files
+
+
+def run_shipped(script_file: str, source: str, argv: list[str], resume: str | None = None,
+                files: dict[str, bytes] | None = None) -> tuple[int, float, dict[str, bytes]]:
+    """A Ray task: run a script from its source in a scratch folder, resuming the run shipped in
+    `files` if asked; return the exit code, the seconds and every file of the job folder, by path
+    relative to it."""
     import os
     import tempfile
 
@@ -238,7 +290,11 @@ def run_shipped(script_file: str, source: str, argv: list[str]) -> tuple[int, fl
         with open(script_path, "w") as f:
             f.write(source)
         job_dir = os.path.join(scratch, "job")
-        returncode, seconds = run_script(script_path, argv, job_dir)
+        for relative, data in (files or {}).items():
+            os.makedirs(os.path.dirname(os.path.join(job_dir, relative)), exist_ok=True)
+            with open(os.path.join(job_dir, relative), "wb") as f:
+                f.write(data)
+        returncode, seconds = run_script(script_path, argv, job_dir, resume)
         files = {}
         for folder, _, names in os.walk(job_dir):
             for name in names:
@@ -311,8 +367,11 @@ def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], obje
     if not todo:
         print(f"all {len(jobs)} runs of sweep '{config.sweep}' are finished")
         return outcome
-    for job in todo:  # what an interrupted or failed run left behind would mix with the new run
-        shutil.rmtree(job.job_dir, ignore_errors=True)
+    for job in todo:
+        prepare(job)
+    resumed = [job.name for job in todo if job.resume]
+    if resumed:
+        print(f"resuming {len(resumed)} interrupted runs from their checkpoints: {', '.join(resumed)}")
     backend = (make_backend or (RayBackend if config.backend == "ray" else LocalBackend))(config)
     display = Display(len(jobs), len(skipped), backend.slots, known_durations(jobs))
     queued, running, futures = list(todo), {}, {}

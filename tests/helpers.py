@@ -243,6 +243,31 @@ def descendants(pid: int) -> set[int]:
     return found
 
 
+def listening_addresses(pids: set[int]) -> set[str]:
+    """The local addresses on which the processes `pids` listen for TCP connections, from the
+    kernel's socket tables (IPv4 as dotted quads; IPv6 as 32 hex digits, ::ffff:a.b.c.d mapped)."""
+    inodes = set()
+    for pid in pids:
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                link = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if link.startswith("socket:["):
+                    inodes.add(link[8:-1])
+        except OSError:  # gone meanwhile
+            pass
+    addresses = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            for line in f.readlines()[1:]:
+                fields = line.split()
+                if fields[3] == "0A" and fields[9] in inodes:  # 0A: LISTEN
+                    address = fields[1].split(":")[0]
+                    if len(address) == 8 or address.startswith("0000000000000000FFFF0000"):
+                        address = ".".join(str(int(address[-2 * i - 2:len(address) - 2 * i], 16)) for i in range(4))
+                    addresses.add(address)
+    return addresses
+
+
 def assert_gone(pids: set[int], within: float = 5.0) -> None:
     """Every process in `pids` has ended within `within` seconds: no orphan is left running."""
     deadline = time.monotonic() + within

@@ -17,7 +17,8 @@ import pytest
 import common
 import plot
 import reproduce
-from helpers import ROOT, default_sigint, write_returns
+from helpers import (ROOT, assert_curves_continue, default_sigint, descendants, kill_after_first_checkpoint,
+                     listening_addresses, write_returns)
 
 TINY = ["ddqn:cartpole", "ddqn:cartpole-buffer-500"]
 TINY_FLAGS = "--total-timesteps 300"
@@ -115,8 +116,33 @@ def test_a_local_sweep_runs_resumes_and_plots(tmp_path):
     assert not outcome["ran"] and len(outcome["skipped"]) == 4
 
 
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_a_killed_run_is_resumed_from_its_checkpoint(tmp_path, backend):
+    config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1, backend=backend,
+                         extra="--total-timesteps 6000 --checkpoint-frequency 1000")
+    (job,) = reproduce.plan(config)
+    run_dir = kill_after_first_checkpoint("ddqn", job.argv, job.job_dir)  # as a killed sweep leaves it
+    outcome = reproduce.sweep(config, [job])
+    assert [j.name for j in outcome["ran"]] == ["ddqn:cartpole seed 1"] and not outcome["failed"]
+    assert run_folders(config) == {job.job_dir: [os.path.basename(run_dir)]}
+    with open(os.path.join(run_dir, "completed.json")) as f:
+        summary = json.load(f)
+    assert summary["global_step"] == 6000 and 1000 <= summary["resumed_at_step"] < 6000
+    assert_curves_continue(run_dir, summary["episodes"])
+    with open(os.path.join(job.job_dir, reproduce.LOG_FILE)) as f:
+        assert f"resuming {run_dir if backend == 'local' else ''}" in f.read()
+
+
+def test_a_local_ray_instance_listens_on_loopback_only(tmp_path):
+    backend = reproduce.RayBackend(tiny_config(tmp_path, backend="ray"))
+    try:
+        addresses = listening_addresses(descendants(os.getpid()) | {os.getpid()})
+    finally:
+        backend.close()
+    assert addresses and addresses <= {"127.0.0.1", "0" * 24 + "01000000"}, addresses  # IPv4's and IPv6's loopback
+
+
 def test_a_ray_sweep_runs_the_same_jobs_and_returns_their_files(tmp_path):
-    pytest.importorskip("ray")
     config = tiny_config(tmp_path, backend="ray")
     outcome = reproduce.sweep(config, reproduce.plan(config))
     assert len(outcome["ran"]) == 4 and not outcome["failed"]
