@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 import tyro
 
-from common import RUNS_DIR, Run, final_return, load_sweeps, mean_std, trailing_mean
+from common import RUNS_DIR, Run, fail, final_return, load_sweeps, make_folder, mean_std, trailing_mean
 
 REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
 
@@ -265,7 +265,11 @@ def write_block(path: str, block: str) -> None:
 
 
 def main(config: Config) -> list[dict]:
-    rows = judge(CLAIMS, load_sweeps(config.runs_root, config.sweeps))
+    runs = load_sweeps(config.runs_root, config.sweeps)
+    if not runs:  # nothing to judge: the verdicts in place stay
+        fail("claims.py", f"no finished runs of {', '.join(config.sweeps)} under {config.runs_root}")
+    make_folder("claims.py", os.path.dirname(os.path.abspath(config.output)), "--output's folder")
+    rows = judge(CLAIMS, runs)
     write_block(config.output, render(rows))
     for r in rows:
         print(f"{r['verdict']:>15}  {r['script']}:{r['preset']}  {r['claim']}")

@@ -30,6 +30,19 @@ def fail(prog: str, message: str) -> None:
     sys.exit(2)
 
 
+def make_folder(prog: str, path: str, flag: str) -> str:
+    """Make the folder `path` (given by `flag`) unless it exists, or fail in one line."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except FileExistsError:
+        fail(prog, f"{flag} {path} is a file, not a folder")
+    except OSError as error:
+        fail(prog, f"{flag} {path}: cannot make the folder ({error.strerror})")
+    if not os.access(path, os.W_OK | os.X_OK):
+        fail(prog, f"{flag} {path}: the folder is not writable")
+    return path
+
+
 def parse_case(entry: str) -> tuple[str, str]:
     """'script:preset' -> (script, preset); ValueError naming the scripts otherwise."""
     script, _, preset = entry.partition(":")

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import RUNS_DIR, fail, final_return, load_sweep, mean_std, script_presets, seconds_to_reach
+from common import RUNS_DIR, fail, final_return, load_sweep, make_folder, mean_std, script_presets, seconds_to_reach
 from plot import SOLVED, X_LABELS, draw, save
 
 
@@ -104,7 +104,7 @@ def main(config: Config) -> list[str]:
     sweeps = [load_sweep(config.runs_root, name) for name in config.sweeps]
     if not set(sweeps[0]) & set(sweeps[1]):
         fail("compare.py", f"the sweeps {config.sweeps[0]} and {config.sweeps[1]} have no finished preset in common")
-    os.makedirs(config.output, exist_ok=True)
+    make_folder("compare.py", config.output, "--output")
     lines = rows(sweeps, config.labels)
     header = [f"# {config.labels[1]} against {config.labels[0]}", "",
               f"Sweeps `{config.sweeps[0]}` and `{config.sweeps[1]}`, written by `benchmarks/compare.py`.", ""]

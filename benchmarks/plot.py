@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import (RUNS_DIR, SCRIPTS_DIR, Run, fail, final_return, load_sweeps, script_presets, seconds_to_reach,
-                    trailing_mean)
+from common import (RUNS_DIR, SCRIPTS_DIR, Run, fail, final_return, load_sweeps, make_folder, script_presets,
+                    seconds_to_reach, trailing_mean)
 
 X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}
 TITLES = {"ddqn": "DDQN", "ppo": "PPO", "ppo_continuous": "PPO (continuous)"}
@@ -205,6 +205,7 @@ def main(config: Config) -> list[str]:
     runs = load_sweeps(config.runs_root, config.sweeps)
     if not runs:
         fail("plot.py", f"no finished runs of {', '.join(config.sweeps)} under {config.runs_root}")
+    make_folder("plot.py", config.output, "--output")
     written = figures(runs, config) + write_table(table(runs, config), config.output)
     for path in written:
         print(path)

@@ -31,7 +31,7 @@ from typing import Callable, Literal
 
 import tyro
 
-from common import RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, load_script, parse_case, script_presets
+from common import RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, load_script, make_folder, parse_case, script_presets
 
 LOG_FILE = "log.txt"
 # one thread per run: several runs share the cores, and torch's threads would fight over them
@@ -424,6 +424,10 @@ def main(config: Config) -> int:
             import ray  # noqa: F401
         except ImportError:
             fail("reproduce.py", "--backend ray needs Ray: pip install -e '.[ray]'")
+    missing = [script for script in SCRIPTS if not os.path.isfile(os.path.join(config.scripts_dir, f"{script}.py"))]
+    if missing:
+        fail("reproduce.py", f"--scripts-dir {config.scripts_dir} has no {', '.join(s + '.py' for s in missing)}")
+    make_folder("reproduce.py", config.runs_root, "--runs-root")
     try:
         jobs = plan(config)
     except ValueError as error:

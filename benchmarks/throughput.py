@@ -39,7 +39,7 @@ import numpy as np
 import torch
 import tyro
 
-from common import check_cases, load_script, read_events
+from common import check_cases, load_script, make_folder, read_events
 
 CASES = [
     "ddqn:cartpole", "ddqn:cartpole-fast", "ddqn:lunarlander-fast",
@@ -241,6 +241,7 @@ def main(config: Config) -> list[dict]:
     ceiling_steps = 500 if config.quick else config.ceiling_steps
     floor_iterations = 50 if config.quick else config.floor_iterations
     pairs = check_cases("throughput.py", cases)
+    make_folder("throughput.py", os.path.dirname(os.path.abspath(config.output)), "--output's folder")  # before hours of timing
 
     rows, floors = [], []
     runs_dir = tempfile.mkdtemp(prefix="throughput-runs-")

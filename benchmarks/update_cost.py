@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import tyro
 
-from common import check_cases, load_script
+from common import check_cases, load_script, make_folder
 
 CASES = ["ddqn:cartpole", "ddqn:cartpole-fast", "ppo:lunarlander", "ppo:lunarlander-fast",
          "ppo_continuous:bipedalwalker-fast"]
@@ -149,6 +149,7 @@ def main(config: Config) -> list[dict]:
     torch.set_num_threads(1)
     cases = CASES[:2] + CASES[3:4] if config.quick and config.cases == CASES else config.cases
     rows = []
+    make_folder("update_cost.py", os.path.dirname(os.path.abspath(config.output)), "--output's folder")  # before hours of timing
     for entry, (name, preset) in zip(cases, check_cases("update_cost.py", cases)):
         torch.manual_seed(0)
         case = ddqn_case(preset, config.quick) if name == "ddqn" else ppo_case(name, preset, config.quick)

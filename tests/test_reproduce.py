@@ -77,6 +77,25 @@ def test_the_command_line_refuses_an_unknown_preset_in_one_line(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+BAD_FOLDERS = [
+    ("reproduce.py", ["--runs-root", "/proc/nope", "--presets", "ddqn:cartpole"], "--runs-root /proc/nope: cannot make"),
+    ("reproduce.py", ["--runs-root", __file__, "--presets", "ddqn:cartpole"], f"--runs-root {__file__} is a file"),
+    ("reproduce.py", ["--scripts-dir", "/nope"], "--scripts-dir /nope has no ddqn.py, ppo.py, ppo_continuous.py"),
+    ("plot.py", ["--sweeps", "nope"], "no finished runs of nope"),
+    ("claims.py", ["--sweeps", "nope"], "no finished runs of nope"),
+    ("throughput.py", ["--quick", "--output", "/proc/x/y"], "--output's folder /proc/x: cannot make the folder"),
+    ("update_cost.py", ["--quick", "--output", "/proc/x/y"], "--output's folder /proc/x: cannot make the folder"),
+]
+
+
+@pytest.mark.parametrize("program, argv, message", BAD_FOLDERS, ids=[f"{p} {' '.join(a)}" for p, a, _ in BAD_FOLDERS])
+def test_the_benchmarks_refuse_bad_folders_in_one_line(tmp_path, program, argv, message):
+    result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", program), *argv], capture_output=True,
+                            text=True, cwd=tmp_path, timeout=120)
+    err = result.stderr
+    assert result.returncode == 2 and err.count("\n") == 1 and err.startswith(f"{program}: error: ") and message in err, err
+
+
 def check_sweep_outputs(config, tmp_path):
     """Every run finished and marked; plot.py draws both figures and a table of 2 seeds each."""
     folders = run_folders(config)
