@@ -1099,7 +1099,7 @@ def main(args: Args) -> dict:
     autoreset = np.zeros(args.num_envs, dtype=bool)
     progress = Progress(args.total_episodes, args.total_timesteps)
     timer = PhaseTimer("env", "act", "update")
-    interrupted, failure, diverged, checkpoint_seconds = False, None, False, 0.0
+    interrupted, failure, diverged, checkpoint_seconds = False, None, False, []  # the seconds of each checkpoint
     start_time = time.perf_counter() - (restored["seconds"] if restored else 0.0)
     episodes = Episodes(args.num_envs, writer, start_time)
     # as --pipeline's learner counts them, and the step of the last SPS logged
@@ -1179,7 +1179,7 @@ def main(args: Args) -> dict:
                     checkpoint_path = save_checkpoint(run_dir, args, global_step, gradient_steps,
                                                       started - start_time, episodes, autoreset, q_network,
                                                       target_network, optimizer, rb, generators)
-                    checkpoint_seconds += time.perf_counter() - started
+                    checkpoint_seconds.append(time.perf_counter() - started)
     except KeyboardInterrupt:
         interrupted = True
         global_step = actor.state["global_step"] if args.pipeline else global_step

@@ -1243,7 +1243,7 @@ def main(args: Args) -> dict:
     global_step = updates = 0
     progress = Progress(args.total_timesteps)
     timer = PhaseTimer("env", "act", "update")
-    interrupted, failure, diverged, checkpoint_seconds, sps_logged_at = False, None, False, 0.0, -1
+    interrupted, failure, diverged, checkpoint_seconds, sps_logged_at = False, None, False, [], -1
     num_updates = -(-args.total_timesteps // args.update_timesteps)
     start_time = time.perf_counter() - (restored["seconds"] if restored else 0.0)
     episodes = Episodes(args.num_envs, writer, start_time)
@@ -1305,7 +1305,7 @@ def main(args: Args) -> dict:
                 checkpoint_path = save_checkpoint(run_dir, args, global_step, updates, started - start_time, episodes,
                                                   agent, optimizer, rollout, source.acting_weights(),
                                                   {"minibatch": minibatch_rng})
-                checkpoint_seconds += time.perf_counter() - started
+                checkpoint_seconds.append(time.perf_counter() - started)
             source.publish(agent, updates)  # the rollout is read: the collector may refill it
     except KeyboardInterrupt:
         interrupted = True
