@@ -1,4 +1,4 @@
-"""Two sweeps of the same presets side by side: what one change of flags does to learning and time.
+"""Sweeps of the same presets side by side: what a change of flags does to learning and time.
 
     python benchmarks/reproduce.py --sweep pipeline-serial --presets ppo:lunarlander-fast --seeds 3 --workers 1
     python benchmarks/reproduce.py --sweep pipeline-on --presets ppo:lunarlander-fast --seeds 3 --workers 1 \\
@@ -6,11 +6,11 @@
     python benchmarks/compare.py --sweeps pipeline-serial pipeline-on --labels serial pipelined \\
         --output results/pipeline
 
-For every preset the two sweeps share: per sweep, the final return (the mean of the last 100
+For every preset the sweeps share: per sweep, the final return (the mean of the last 100
 episodes of each seed; mean +/- std over seeds), the best 100-episode mean, SPS, wall seconds, and
 the wall seconds until the 100-episode mean first reached the env's solved level; then whether
-every seed of the second sweep ended within the first sweep's spread over seeds (its lowest to
-its highest final return), or above it. One figure per preset: both sweeps' mean +/- std
+every seed of each later sweep ended within the first sweep's spread over seeds (its lowest to
+its highest final return), or above it. One figure per preset: every sweep's mean +/- std
 against environment steps and against wall seconds. Writes <output>/table.md and the PNGs.
 """
 
@@ -29,7 +29,7 @@ from plot import SOLVED, X_LABELS, draw, save
 @dataclass
 class Config:
     sweeps: list[str] = field(default_factory=lambda: ["pipeline-serial", "pipeline-on"])
-    """the two sweeps' names, as given to reproduce.py: the reference first"""
+    """the sweeps' names (two or more), as given to reproduce.py: the reference first"""
     labels: list[str] = field(default_factory=lambda: ["serial", "pipelined"])
     """what each sweep changed, for the table and the legends"""
     runs_root: str = RUNS_DIR
@@ -58,11 +58,16 @@ def solved_text(runs, threshold: float | None) -> str:
     return f"{np.mean(reached):.0f} ({len(reached)}/{len(runs)})" if reached else f"never (0/{len(runs)})"
 
 
+def shared(sweeps: list[dict]) -> list[tuple[str, str]]:
+    """The presets that every sweep has finished runs of."""
+    return sorted(set.intersection(*(set(sweep) for sweep in sweeps)))
+
+
 def rows(sweeps: list[dict], labels: list[str]) -> list[str]:
     lines = ["| script:preset | run | seeds | final return (last 100) | best 100-episode mean | SPS | wall s "
              "| s to reach solved (seeds) | seeds' final returns | against the first |",
              "|-|-|-|-|-|-|-|-|-|-|"]
-    for key in sorted(set(sweeps[0]) & set(sweeps[1])):
+    for key in shared(sweeps):
         finals = [[final_return(run) for run in sweep[key]] for sweep in sweeps]
         for i, (sweep, label) in enumerate(zip(sweeps, labels)):
             runs = sweep[key]
@@ -73,7 +78,7 @@ def rows(sweeps: list[dict], labels: list[str]) -> list[str]:
             lines.append(f"| {key[0]}:{key[1]} | {label} | {len(runs)} | {mean_std(finals[i])} | {mean_std(best)} | "
                          f"{np.mean(sps):.0f} | {np.mean(seconds):.0f} | {solved_text(runs, threshold)} | "
                          f"{', '.join(f'{v:.1f}' for v in finals[i])} | "
-                         f"{'-' if i == 0 else verdict(finals[0], finals[1])} |")
+                         f"{'-' if i == 0 else verdict(finals[0], finals[i])} |")
     return lines
 
 
@@ -84,7 +89,7 @@ def figures(sweeps: list[dict], labels: list[str], config: Config) -> list[str]:
     import matplotlib.pyplot as plt
 
     written = []
-    for script, preset in sorted(set(sweeps[0]) & set(sweeps[1])):
+    for script, preset in shared(sweeps):
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
         for ax, x in zip(axes, ("steps", "seconds")):
             for sweep, label in zip(sweeps, labels):
@@ -99,15 +104,16 @@ def figures(sweeps: list[dict], labels: list[str], config: Config) -> list[str]:
 
 
 def main(config: Config) -> list[str]:
-    if len(config.sweeps) != 2 or len(config.labels) != 2:
-        fail("compare.py", "--sweeps and --labels take two names each")
+    if len(config.sweeps) < 2 or len(config.labels) != len(config.sweeps):
+        fail("compare.py", "--sweeps takes two names or more, and --labels one per sweep")
     sweeps = [load_sweep(config.runs_root, name) for name in config.sweeps]
-    if not set(sweeps[0]) & set(sweeps[1]):
-        fail("compare.py", f"the sweeps {config.sweeps[0]} and {config.sweeps[1]} have no finished preset in common")
+    if not shared(sweeps):
+        fail("compare.py", f"the sweeps {' and '.join(config.sweeps)} have no finished preset in common")
     make_folder("compare.py", config.output, "--output")
     lines = rows(sweeps, config.labels)
-    header = [f"# {config.labels[1]} against {config.labels[0]}", "",
-              f"Sweeps `{config.sweeps[0]}` and `{config.sweeps[1]}`, written by `benchmarks/compare.py`.", ""]
+    names = ", ".join(f"`{name}`" for name in config.sweeps)
+    header = [f"# {', '.join(config.labels[1:])} against {config.labels[0]}", "",
+              f"Sweeps {names}, written by `benchmarks/compare.py`.", ""]
     with open(os.path.join(config.output, "table.md"), "w") as f:
         f.write("\n".join(header + lines) + "\n")
     print("\n".join(lines))

@@ -1,4 +1,4 @@
-"""benchmarks/compare.py on two hand-built sweeps of the same presets."""
+"""benchmarks/compare.py on hand-built sweeps of the same presets."""
 
 import os
 
@@ -42,6 +42,19 @@ def test_the_table_puts_the_second_sweep_against_the_firsts_spread(tmp_path):
         "| ddqn:cartpole-fast | pipelined | 2 | 470.0 +/- 20.0 | 470.0 +/- 20.0 | 2000 | 12 | 100 (1/2) "
         "| 450.0, 490.0 | within or above |",
     ]
+
+
+def test_a_third_sweep_is_judged_against_the_first(tmp_path):
+    root = tmp_path / "runs"
+    for sweep, finals in [("ref", [400.0, 480.0]), ("a", [450.0, 490.0]), ("b", [300.0, 500.0])]:
+        hand_built_sweep(root, sweep, "cartpole-fast", finals, sps=1000)
+    output = str(tmp_path / "out")
+    compare.main(compare.Config(sweeps=["ref", "a", "b"], labels=["preset", "flag a", "flag b"], runs_root=str(root),
+                                output=output))
+    table = open(os.path.join(output, "table.md")).read().splitlines()
+    assert table[0] == "# flag a, flag b against preset"
+    assert [line.rsplit("|", 2)[-2].strip() for line in table if line.startswith("| ddqn:")] == [
+        "-", "within or above", "1 of 2 seeds below"]
 
 
 def test_verdicts():
