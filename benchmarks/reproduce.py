@@ -7,7 +7,11 @@ single-file script with its own flags, `--workers` at a time, on this machine or
     python benchmarks/reproduce.py --backend ray --ray-address auto   # over a Ray cluster
 
 A run goes to <runs-root>/<sweep>/<script>/<preset>/seed-<k>/: the script's TensorBoard run
-folder and log.txt, its stdout and stderr. The scripts write completed.json into their run
+folder and log.txt, its stdout and stderr. A run never outlives the sweep that started it (the
+kernel kills it when the sweep dies, however it dies), and a job folder has one writer: the
+sweep that runs it holds an fcntl lock on its `sweep.lock`, which the kernel releases when that
+sweep dies, so a second sweep of the same name skips what the first is running ("running
+elsewhere") and takes over what a dead one left. The scripts write completed.json into their run
 folder when they finish, so running the same command again skips finished runs, resumes an
 interrupted or killed run from the last checkpoint it wrote (--resume), and re-runs from the
 start one that left no checkpoint. Failures are listed at the end with their logs' last lines.
@@ -17,6 +21,8 @@ start one that left no checkpoint. Failures are listed at the end with their log
 from __future__ import annotations
 
 import concurrent.futures
+import ctypes
+import fcntl
 import glob
 import json
 import os
@@ -34,6 +40,7 @@ import tyro
 from common import RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, load_script, make_folder, parse_case, script_presets
 
 LOG_FILE = "log.txt"
+LOCK_FILE = "sweep.lock"
 # one thread per run: several runs share the cores, and torch's threads would fight over them
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
@@ -132,14 +139,17 @@ def resumable_run(job_dir: str) -> str | None:
 
 def prepare(job: Job) -> None:
     """Before a job runs again: keep the interrupted run it can resume (and its log), clear the rest,
-    which would mix with the new run."""
+    which would mix with the new run (the lock file stays: this sweep holds it)."""
     job.resume = resumable_run(job.job_dir)
-    if job.resume is None:
-        shutil.rmtree(job.job_dir, ignore_errors=True)
-        return
-    for name in os.listdir(job.job_dir):
-        if name not in (job.resume, LOG_FILE):
-            shutil.rmtree(os.path.join(job.job_dir, name), ignore_errors=True)
+    clear(job.job_dir, keep={LOCK_FILE} if job.resume is None else {LOCK_FILE, job.resume, LOG_FILE})
+
+
+def clear(folder: str, keep: set[str]) -> None:
+    """Delete everything in `folder` but the entries named in `keep`."""
+    for name in os.listdir(folder):
+        if name not in keep:
+            path = os.path.join(folder, name)
+            shutil.rmtree(path, ignore_errors=True) if os.path.isdir(path) else os.remove(path)
 
 
 def completed_runs(job_dir: str) -> list[str]:
@@ -148,6 +158,30 @@ def completed_runs(job_dir: str) -> list[str]:
 
 
 _children: set[subprocess.Popen] = set()  # the runs in progress, to interrupt them on Ctrl-C
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_the_sweep() -> Callable[[], None]:
+    """What a run's process calls before its script starts: the kernel then SIGKILLs it when the
+    thread of the sweep that started it dies (Linux's PR_SET_PDEATHSIG), so no run outlives a
+    killed sweep. libc is loaded here, before the fork; the child only calls into it."""
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    return lambda: prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def lock_job(job: Job) -> int | None:
+    """Take the job folder's lock for this process (an open file that the kernel unlocks when the
+    process dies, however it dies); None where another live process holds it."""
+    os.makedirs(job.job_dir, exist_ok=True)
+    fd = os.open(os.path.join(job.job_dir, LOCK_FILE), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())  # for a reader; the lock itself is the kernel's
+    return fd
 
 
 def run_script(script_path: str, argv: list[str], job_dir: str, resume: str | None = None) -> tuple[int, float]:
@@ -160,6 +194,7 @@ def run_script(script_path: str, argv: list[str], job_dir: str, resume: str | No
         process = subprocess.Popen(
             [sys.executable, script_path, *argv, "--runs-dir", job_dir, *resuming],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env={**os.environ, **ONE_THREAD_ENV},
+            preexec_fn=die_with_the_sweep(),
         )
         _children.add(process)
         try:
@@ -253,7 +288,7 @@ class RayBackend:
             with open(os.path.join(job.job_dir, LOG_FILE), "w") as f:
                 f.write(f"Ray task failed: {error}\n")
             return 1, 0.0
-        shutil.rmtree(job.job_dir, ignore_errors=True)  # the task returns the whole job folder, as it left it
+        clear(job.job_dir, keep={LOCK_FILE})  # the task returns the whole job folder, as it left it
         for relative, data in files.items():
             path = os.path.join(job.job_dir, relative)
             os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -272,8 +307,9 @@ def job_files(job: Job) -> dict[str, bytes]:
         for folder, _, names in os.walk(job.job_dir):
             for name in names:
                 path = os.path.join(folder, name)
-                with open(path, "rb") as f:
-                    files[os.path.relpath(path, job.job_dir)] = f.read()
+                if path != os.path.join(job.job_dir, LOCK_FILE):  # the lock stays with the sweep
+                    with open(path, "rb") as f:
+                        files[os.path.relpath(path, job.job_dir)] = f.read()
     return files
 
 
@@ -360,20 +396,47 @@ def known_durations(jobs: list[Job]) -> dict[str, list[float]]:
 
 
 def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], object] | None = None) -> dict:
-    """Run the jobs not yet finished; return {'ran': [...], 'skipped': [...], 'failed': [(job, code, tail)]}."""
-    todo = [job for job in jobs if not completed_runs(job.job_dir)]
-    skipped = [job for job in jobs if job not in todo]
-    outcome = {"ran": [], "skipped": skipped, "failed": [], "interrupted": False}
+    """Run the jobs not yet finished and not held by another live sweep; return {'ran': [...],
+    'skipped': [...] (finished before), 'elsewhere': [...] (another sweep runs them), 'failed':
+    [(job, code, tail)], 'interrupted': bool}: every job in exactly one of the lists."""
+    locks, elsewhere = {}, []
+    for job in jobs:
+        if completed_runs(job.job_dir):
+            continue
+        fd = lock_job(job)
+        if fd is None:
+            elsewhere.append(job)
+        elif completed_runs(job.job_dir):  # another sweep finished it meanwhile
+            os.close(fd)
+        else:
+            locks[job] = fd
+    todo = [job for job in jobs if job in locks]
+    skipped = [job for job in jobs if job not in locks and job not in elsewhere]
+    outcome = {"ran": [], "skipped": skipped, "elsewhere": elsewhere, "failed": [], "interrupted": False}
+    if elsewhere:
+        print(f"{len(elsewhere)} runs are running elsewhere (another sweep holds them): "
+              f"{', '.join(job.name for job in elsewhere)}")
     if not todo:
-        print(f"all {len(jobs)} runs of sweep '{config.sweep}' are finished")
+        print(f"all {len(jobs)} runs of sweep '{config.sweep}' are finished or running elsewhere")
         return outcome
+    try:
+        return run_jobs(config, jobs, todo, outcome, locks, make_backend)
+    finally:
+        for fd in locks.values():
+            os.close(fd)
+
+
+def run_jobs(config: Config, jobs: list[Job], todo: list[Job], outcome: dict, locks: dict,
+             make_backend: Callable[[Config], object] | None) -> dict:
+    """`sweep`'s work on the jobs it holds the locks of; each lock goes as its job ends."""
     for job in todo:
         prepare(job)
     resumed = [job.name for job in todo if job.resume]
     if resumed:
         print(f"resuming {len(resumed)} interrupted runs from their checkpoints: {', '.join(resumed)}")
     backend = (make_backend or (RayBackend if config.backend == "ray" else LocalBackend))(config)
-    display = Display(len(jobs), len(skipped), backend.slots, known_durations(jobs))
+    display = Display(len(jobs) - len(outcome["elsewhere"]), len(outcome["skipped"]), backend.slots,
+                      known_durations(jobs))
     queued, running, futures = list(todo), {}, {}
     try:
         while queued or running:
@@ -386,6 +449,7 @@ def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], obje
                 job = futures.pop(future)
                 returncode, seconds = backend.result(future)
                 del running[job]
+                os.close(locks.pop(job))
                 if returncode == 0 and completed_runs(job.job_dir):
                     outcome["ran"].append(job)
                     display.seconds.setdefault(f"{job.script}:{job.preset}", []).append(seconds)
@@ -412,7 +476,8 @@ def print_outcome(outcome: dict, config: Config) -> int:
         for line in tail:
             print(f"    {line}", file=sys.stderr)
     print(f"sweep '{config.sweep}': {len(outcome['ran'])} ran, {len(outcome['skipped'])} skipped (finished before), "
-          f"{len(outcome['failed'])} failed; runs in {os.path.join(config.runs_root, config.sweep)}")
+          f"{len(outcome['elsewhere'])} running elsewhere, {len(outcome['failed'])} failed; "
+          f"runs in {os.path.join(config.runs_root, config.sweep)}")
     if outcome["interrupted"]:
         return 130
     return 1 if outcome["failed"] else 0

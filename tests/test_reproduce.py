@@ -5,6 +5,7 @@ import csv
 import glob
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -17,7 +18,7 @@ import pytest
 import common
 import plot
 import reproduce
-from helpers import (ROOT, assert_curves_continue, default_sigint, descendants, kill_after_first_checkpoint,
+from helpers import (ROOT, assert_curves_continue, assert_gone, default_sigint, descendants, processes, kill_after_first_checkpoint,
                      listening_addresses, write_returns)
 
 TINY = ["ddqn:cartpole", "ddqn:cartpole-buffer-500"]
@@ -303,3 +304,105 @@ def test_the_time_left_comes_from_the_preset_then_the_script_then_any_run(tmp_pa
     assert display.seconds_left(jobs[1:], {jobs[0]: 100.0}, now=104.0) == (6 + 320 + 320) / 2
     assert display.seconds_left(jobs[1:], {jobs[0]: 100.0}, now=150.0) == (0 + 320 + 320) / 2  # overdue: none left
     assert reproduce.Display(3, 0, 2, {}).seconds_left(jobs, {}) is None
+
+
+# --- sweeps under faults: no orphan runs, one writer per job folder ------------------------------
+
+
+def sweep_command(runs_root, *flags) -> list[str]:
+    return [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "--runs-root", str(runs_root), *flags]
+
+
+def command_line(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline") as f:
+            return f.read()
+    except OSError:  # ended meanwhile
+        return ""
+
+
+def wait_for_runs(sweep: subprocess.Popen, count: int, timeout: float = 120) -> set[int]:
+    """The pids of the `count` runs a sweep has started (the scripts' processes, on the local backend
+    from cleanrl_style/, on Ray from a task's scratch folder), once all are alive."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        runs = {pid for pid in descendants(sweep.pid) if re.search(r"(ddqn|ppo|ppo_continuous)\.py\0", command_line(pid))}
+        if len(runs) >= count:
+            return runs
+        assert sweep.poll() is None, sweep.communicate()
+        time.sleep(0.05)
+    raise AssertionError(f"fewer than {count} runs started within {timeout} s")
+
+
+# Ray ends a dead driver's tasks once its raylet notices (about 3 s here); its two agent processes
+# find the raylet gone and exit about a minute later, and the test ends them sooner
+@pytest.mark.parametrize("backend, within", [("local", 2.0), ("ray", 10.0)])
+def test_a_killed_sweep_takes_its_runs_with_it(tmp_path, backend, within):
+    long_runs = "--extra=--total-timesteps 100000000"
+    sweep = subprocess.Popen(sweep_command(tmp_path, "--sweep", "killed", "--presets", "ddqn:cartpole", "ppo:cartpole",
+                                           "--seeds", "1", "--workers", "2", "--backend", backend, long_runs),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    runs = wait_for_runs(sweep, 2)
+    everything = descendants(sweep.pid)  # with Ray: the local instance's processes too
+    sweep.kill()  # SIGKILL: no handler runs, as after an out-of-memory kill
+    sweep.wait()
+    try:
+        assert_gone(runs, within=within)
+        agents = {pid for pid in everything if re.search(r"ray::(DashboardAgent|RuntimeEnvAgent)", command_line(pid))}
+        assert_gone(everything - agents, within=within)
+    finally:
+        for pid in everything & set(processes()):
+            os.kill(pid, signal.SIGKILL)
+
+
+def outcome_counts(stdout: str) -> dict[str, int]:
+    """The counts of a sweep's last line: 'sweep 'x': 3 ran, 0 skipped (...), 1 running elsewhere, 0 failed; ...'."""
+    line = [line for line in stdout.splitlines() if line.startswith("sweep '")][-1]
+    return {name: int(number) for number, name in re.findall(r"(\d+) (ran|skipped|running elsewhere|failed)", line)}
+
+
+def test_two_sweeps_of_one_name_run_each_run_once(tmp_path):
+    command = sweep_command(tmp_path, "--sweep", "twice", "--presets", *TINY, "--seeds", "2", "--workers", "1",
+                            "--extra=--total-timesteps 3000")
+    sweeps = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [sweep.communicate(timeout=300) for sweep in sweeps]
+    assert [sweep.returncode for sweep in sweeps] == [0, 0], results
+    counts = [outcome_counts(out) for out, _ in results]
+    assert sum(c["ran"] for c in counts) == 4 and all(c["failed"] == 0 for c in counts), counts
+    for c in counts:  # each sweep accounts for every run once: its own, another's in flight, or finished
+        assert c["ran"] + c["skipped"] + c["running elsewhere"] == 4, counts
+    config = tiny_config(tmp_path, sweep="twice", runs_root=str(tmp_path))
+    assert all(len(runs) == 1 for runs in run_folders(config).values()) and len(run_folders(config)) == 4
+    for job_dir in run_folders(config):
+        assert open(os.path.join(job_dir, reproduce.LOG_FILE)).read().count("run folder: ") == 1
+
+
+def test_a_lock_left_by_a_dead_sweep_is_taken_over(tmp_path):
+    config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1,
+                         extra="--total-timesteps 6000 --checkpoint-frequency 1000")
+    (job,) = reproduce.plan(config)
+    run_dir = kill_after_first_checkpoint("ddqn", job.argv, job.job_dir)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    with open(os.path.join(job.job_dir, reproduce.LOCK_FILE), "w") as f:
+        f.write(f"{dead.pid}\n")  # the lock file of a sweep that died; the kernel holds no lock on it
+    outcome = reproduce.sweep(config, [job])
+    assert [j.name for j in outcome["ran"]] == ["ddqn:cartpole seed 1"] and not outcome["elsewhere"]
+    with open(os.path.join(run_dir, "completed.json")) as f:
+        assert json.load(f)["resumed_at_step"] >= 1000  # taken over and resumed from the checkpoint
+
+
+def test_a_job_whose_lock_is_held_is_running_elsewhere(tmp_path):
+    config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1)
+    (job,) = reproduce.plan(config)
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'w'); "
+                               "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)",
+                               os.path.join(job.job_dir, reproduce.LOCK_FILE)], stdout=subprocess.PIPE, text=True)
+    try:
+        os.makedirs(job.job_dir, exist_ok=True)
+        assert holder.stdout.readline() == "held\n"
+        outcome = reproduce.sweep(config, [job])
+        assert outcome["elsewhere"] == [job] and not outcome["ran"] and not outcome["failed"]
+    finally:
+        holder.kill()
+        holder.wait()
