@@ -1214,6 +1214,40 @@ def check_finite(losses: dict[str, float], network: nn.Module, global_step: int,
                        f"the last good checkpoint is {checkpoint or 'none (see --checkpoint-frequency)'}")
 
 
+# the metrics of TensorBoard's HParams table, logged at a run's end: tag -> what it is
+HPARAM_METRICS = {"hparams/final_return": "final return (last 100 episodes)",
+                  "hparams/best_return": "best 100-episode mean", "hparams/eval_return": "evaluation return",
+                  "hparams/sps": "SPS", "hparams/seconds": "wall seconds"}
+
+
+def write_hparams(writer: SummaryWriter, args: Args, run_dir: str) -> None:
+    """TensorBoard's HParams data (its own summary API): every Args field, and the preset its
+    exp_name names, as a hyperparameter under the same keys in every run of this script, so that
+    a sweep's runs share one table; a field that may be None is always text, so that each key
+    keeps one type. The metrics (HPARAM_METRICS) are logged by `log_hparam_metrics`."""
+    from tensorboard.plugins.hparams import summary_v2 as hp
+
+    named_after = args.exp_name.split("-", 1)[-1]  # `named` calls a preset's runs '<algorithm>-<preset>'
+    preset = named_after if named_after in PRESETS else ""
+    values = {"preset": preset}
+    for field in dataclasses.fields(Args):
+        value = getattr(args, field.name)
+        values[field.name] = str(value) if "None" in str(field.type) else value
+    metrics = [hp.Metric(tag, display_name=name) for tag, name in HPARAM_METRICS.items()]
+    writer.file_writer.add_summary(hp.hparams_config_pb(hparams=[hp.HParam(k) for k in values], metrics=metrics))
+    writer.file_writer.add_summary(hp.hparams_pb(values, trial_id=os.path.basename(run_dir)))
+
+
+def log_hparam_metrics(writer: SummaryWriter, summary: dict) -> None:
+    """The HParams table's metrics from a run's summary (no evaluation return without one)."""
+    values = {"hparams/final_return": summary["mean_recent_return"], "hparams/best_return": summary["best_recent_return"],
+              "hparams/eval_return": np.mean(summary["eval_returns"]) if summary["eval_returns"] else None,
+              "hparams/sps": summary["sps"], "hparams/seconds": summary["seconds"]}
+    for tag, value in values.items():
+        if value is not None and math.isfinite(value):
+            writer.add_scalar(tag, value, summary["global_step"])
+
+
 def save_checkpoint(run_dir: str, args: Args, global_step: int, updates: int, seconds: float, episodes: Episodes,
                     agent: Agent, optimizer: torch.optim.Optimizer, rollout: Rollout,
                     acting_weights: torch.Tensor | None, generators: dict) -> str:
@@ -1255,6 +1289,7 @@ def main(args: Args) -> dict:
             "hyperparameters",
             "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
         )
+        write_hparams(writer, args, run_dir)
 
     # --- set-up: seeding, the agent, and the source of rollouts (the envs, the numpy policy, the storage)
     random.seed(args.seed)
@@ -1372,11 +1407,12 @@ def main(args: Args) -> dict:
 
     stopped = interrupted or failure is not None
     eval_returns = evaluate(agent, obs_rms, args, device, writer, run_dir, action_std) if args.eval_episodes and not stopped else None
-    writer.close()
     summary = run_summary(run_dir, episodes, global_step, sps, start_time, updates=updates, interrupted=interrupted,
                           failure=failure, model_path=model_path, eval_returns=eval_returns,
                           checkpoint=checkpoint_path, checkpoint_seconds=checkpoint_seconds,
                           resumed_at_step=restored["global_step"] if restored else None)
+    log_hparam_metrics(writer, summary)
+    writer.close()
     if not stopped:
         mark_completed(run_dir, summary)
     return {**summary, "objects": {"agent": agent}}

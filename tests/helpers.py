@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import glob
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
+import urllib.request
 
 import gymnasium as gym
 import numpy as np
@@ -443,6 +446,36 @@ def assert_a_bad_checkpoint_falls_back_or_is_refused(script, make_args, runs_dir
     with pytest.raises(script.CheckpointError, match="cannot be read .*no checkpoint before it"):
         script.read_checkpoint(first["run_dir"])
     assert not marker.exists()
+
+
+@contextlib.contextmanager
+def tensorboard_server(logdir, timeout: float = 60):
+    """The real TensorBoard over `logdir`, on a free port of 127.0.0.1 (its own Python reader);
+    yields `query(path, body=None)`, which GETs a data endpoint (POSTs `body` as JSON) and returns
+    its JSON; the server is stopped, and gone, at the end."""
+    log = open(os.path.join(str(logdir), "..", "tensorboard.log"), "w+")
+    process = subprocess.Popen([os.path.join(os.path.dirname(sys.executable), "tensorboard"), "--logdir", str(logdir),
+                                "--host", "127.0.0.1", "--port", "0", "--load_fast=false", "--reload_interval", "1"],
+                               stdout=log, stderr=log, text=True)
+    try:
+        deadline, url = time.monotonic() + timeout, None
+        while url is None:
+            assert process.poll() is None and time.monotonic() < deadline, open(log.name).read()
+            time.sleep(0.1)
+            found = re.search(r"at (http://127\.0\.0\.1:\d+)/", open(log.name).read())
+            url = found and found.group(1)
+
+        def query(path: str, body: dict | None = None):
+            data = None if body is None else json.dumps(body).encode()
+            request = urllib.request.Request(url + path, data=data, headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(request, timeout=30) as response:
+                return json.loads(response.read())
+
+        yield query
+    finally:
+        process.kill()
+        process.wait()
+        log.close()
 
 
 def assert_marked_completed(summary: dict) -> None:

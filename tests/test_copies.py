@@ -11,12 +11,13 @@ IN_ALL_THREE = ["Preset", "make_env", "make_vector_env", "EnvPoolVectorEnv", "be
                 "close_envs", "run_summary", "mark_completed", "check_vector_mode", "shared_zeros", "write_weights",
                 "read_weights", "die_with_parent", "CheckpointError", "Diverged", "read_file", "write_checkpoint",
                 "read_checkpoint", "resumed_args", "random_streams", "restore_random_streams", "keep_events_until",
-                "check_finite", "make_eval_env", "flag_value", "fail", "check_runs_dir", "check_memory"]
+                "check_finite", "make_eval_env", "flag_value", "fail", "check_runs_dir", "check_memory", "write_hparams",
+                "log_hparam_metrics"]
 IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "RunningMeanStd", "cut_value_weights", "discounted_returns",
                "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "explained_variance",
                "Episodes", "Progress", "named", "CollectorFailed", "run_collector", "rng_to_words",
                "rng_state_from_words", "save_checkpoint"]
-CONSTANTS = ["CHECKPOINT", "RESUMABLE", "BY_EPISODE"]
+CONSTANTS = ["CHECKPOINT", "RESUMABLE", "BY_EPISODE", "HPARAM_METRICS"]
 
 
 @pytest.mark.parametrize("name", IN_ALL_THREE)
