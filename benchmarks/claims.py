@@ -3,11 +3,14 @@
     python benchmarks/claims.py --sweeps report        # -> benchmarks/results/report/REPRODUCTION.md
 
 Each claim is a metric computed per seed and a test that decides it:
-- against the best setting: the claim names a direction (lower, higher); with d the difference
-  of the seed means and se its standard error (sqrt(s1^2/n1 + s2^2/n2), sample stds), the
-  claim is reproduced when d lies in the claimed direction by more than se, not reproduced
-  when it lies the other way by more than se, and inconclusive in between;
-- against zero (a trend): the same with the seeds' mean and its standard error;
+- against the best setting: the claim names a direction (lower, higher). The statistic is the
+  difference of the interquartile means (IQM) over seeds, with its 95% percentile interval from
+  a stratified bootstrap (each setting's seeds resampled with replacement, 10,000 times; Agarwal
+  et al., NeurIPS 2021). The claim is reproduced when the whole interval lies in the claimed
+  direction from 0, not reproduced when it lies the other way, and inconclusive when it holds 0
+  (or a setting has a single seed). The row also gives the probability of improvement, P(a seed
+  of the variation beats a seed of the best setting);
+- against zero (a trend): the same with the interval of the seeds' IQM;
 - against a range (a level such as "close to 200"): the mean over seeds inside the range, or not;
 - a spread ("higher variance"): the std over seeds at least 1.5x the best's (reproduced), at
   most 1/1.5x (not reproduced), or in between (inconclusive).
@@ -23,7 +26,8 @@ from typing import Callable
 import numpy as np
 import tyro
 
-from common import RUNS_DIR, Run, fail, final_return, load_sweeps, make_folder, mean_std, trailing_mean
+from common import (RUNS_DIR, Run, difference_interval, fail, final_return, iqm, iqm_interval, iqm_text, load_sweeps,
+                    make_folder, mean_std, probability_of_improvement, trailing_mean)
 
 REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
 
@@ -77,27 +81,31 @@ def mean_curve_peak(runs: list[Run], window: int = 100) -> float:
 
 def against_best(values: list[float], best: list[float], direction: int, what: str) -> tuple[str, str]:
     """(verdict, why) for 'the variation's metric is lower (direction -1) / higher (+1) than the best's'."""
-    d = float(np.mean(values) - np.mean(best))
-    se = float(np.sqrt(np.var(values, ddof=1) / len(values) + np.var(best, ddof=1) / len(best))) \
-        if len(values) > 1 and len(best) > 1 else float("nan")
-    why = (f"{what}: {mean_std(values)} against the best setting's {mean_std(best)} "
-           f"(seeds {len(values)} and {len(best)}); difference {d:+.1f}, standard error {se:.1f}")
-    return decide(direction * d, se), why
+    low, high = difference_interval(values, best)
+    why = (f"{what}: IQM {iqm_text(values)} against the best setting's {iqm_text(best)} (mean +/- std "
+           f"{mean_std(values)} and {mean_std(best)}; seeds {len(values)} and {len(best)}); difference of IQMs "
+           f"{iqm(values) - iqm(best):+.1f}, 95% interval [{low:+.1f}, {high:+.1f}]; probability of improvement "
+           f"{probability_of_improvement(values, best):.2f}")
+    return decide(direction, low, high, min(len(values), len(best))), why
 
 
 def against_zero(values: list[float], direction: int, what: str) -> tuple[str, str]:
     """(verdict, why) for 'the metric is below (direction -1) / above (+1) zero'."""
-    m = float(np.mean(values))
-    se = float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
-    return decide(direction * m, se), f"{what}: {mean_std(values)} over {len(values)} seeds, standard error {se:.1f}"
+    low, high = iqm_interval(values)
+    why = f"{what}: IQM {iqm_text(values)} (mean +/- std {mean_std(values)}) over {len(values)} seeds"
+    return decide(direction, low, high, len(values)), why
 
 
-def decide(signed_difference: float, se: float) -> str:
-    if not np.isfinite(se):
+def decide(direction: int, low: float, high: float, seeds: int) -> str:
+    """The verdict of a 95% interval [low, high] for a claim that the statistic lies on the side
+    `direction` of 0: reproduced if all of the interval does, not reproduced if all of it lies on
+    the other side, inconclusive if it holds 0 or rests on a single seed."""
+    signed = sorted((direction * low, direction * high))
+    if seeds < 2:
         return "inconclusive"
-    if signed_difference > se:
+    if signed[0] > 0:
         return "reproduced"
-    if signed_difference < -se:
+    if signed[1] < 0:
         return "not reproduced"
     return "inconclusive"
 

@@ -172,6 +172,57 @@ def mean_std(values: list[float]) -> str:
     return f"{np.mean(values):.1f} +/- {np.std(values):.1f}"
 
 
+# --- statistics over seeds, as "Deep RL at the Edge of the Statistical Precipice" (Agarwal et al.,
+# NeurIPS 2021) recommends for a few seeds; numpy only, checked against hand-computed cases
+
+BOOTSTRAP_SAMPLES = 10_000
+
+
+def iqm(values, axis: int = -1) -> np.ndarray | float:
+    """The interquartile mean along `axis`: the mean of what is left when the lowest and the
+    highest quarter are dropped, floor(n / 4) values each (scipy's trim_mean(x, 0.25))."""
+    x = np.sort(np.asarray(values, dtype=np.float64), axis=axis)
+    n = x.shape[axis]
+    cut = n // 4
+    return np.take(x, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
+
+
+def resample(values, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """`reps` bootstrap resamples of one setting's seeds, [reps, seeds], drawn with replacement.
+    Resampling each setting on its own is the stratified bootstrap with one task per setting."""
+    values = np.asarray(values, dtype=np.float64)
+    return values[rng.integers(0, len(values), size=(reps, len(values)))]
+
+
+def iqm_interval(values, confidence: float = 0.95, reps: int = BOOTSTRAP_SAMPLES, seed: int = 0) -> tuple[float, float]:
+    """The percentile bootstrap interval of the seeds' IQM."""
+    estimates = iqm(resample(values, reps, np.random.default_rng(seed)))
+    tail = 100 * (1 - confidence) / 2
+    return float(np.percentile(estimates, tail)), float(np.percentile(estimates, 100 - tail))
+
+
+def difference_interval(values, reference, confidence: float = 0.95, reps: int = BOOTSTRAP_SAMPLES,
+                        seed: int = 0) -> tuple[float, float]:
+    """The percentile bootstrap interval of IQM(values) - IQM(reference), each resampled on its own."""
+    rng = np.random.default_rng(seed)
+    estimates = iqm(resample(values, reps, rng)) - iqm(resample(reference, reps, rng))
+    tail = 100 * (1 - confidence) / 2
+    return float(np.percentile(estimates, tail)), float(np.percentile(estimates, 100 - tail))
+
+
+def probability_of_improvement(values, reference) -> float:
+    """P(X > Y) for a seed X of `values` and a seed Y of `reference`, ties counting half: the
+    Mann-Whitney U statistic over n m."""
+    x, y = np.asarray(values, dtype=np.float64)[:, None], np.asarray(reference, dtype=np.float64)[None, :]
+    return float(np.mean((x > y) + 0.5 * (x == y)))
+
+
+def iqm_text(values) -> str:
+    """'IQM [low, high]' of a setting's seeds, as the tables give it."""
+    low, high = iqm_interval(values)
+    return f"{iqm(values):.1f} [{low:.1f}, {high:.1f}]"
+
+
 def seconds_to_reach(returns: list[float], seconds: list[float], threshold: float, window: int = 100) -> float | None:
     """Wall seconds at the first episode where the mean of the last `window` returns reaches
     `threshold` (None if it never does); fewer than `window` episodes never count."""

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import (RUNS_DIR, SCRIPTS_DIR, Run, fail, final_return, load_sweeps, make_folder, script_presets,
-                    seconds_to_reach, trailing_mean)
+from common import (RUNS_DIR, SCRIPTS_DIR, Run, fail, final_return, iqm, iqm_interval, load_sweeps, make_folder,
+                    probability_of_improvement, script_presets, seconds_to_reach, trailing_mean)
 
 X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}
 TITLES = {"ddqn": "DDQN", "ppo": "PPO", "ppo_continuous": "PPO (continuous)"}
@@ -145,6 +145,38 @@ def figures(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[str]
     return written
 
 
+def aggregate_figures(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[str]:
+    """One figure per env: every setting's final return as its seeds' IQM with the 95% stratified
+    bootstrap interval, the report's best settings marked; return the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_env: dict[str, list[tuple[str, str]]] = {}
+    for script, preset in sorted(runs):
+        by_env.setdefault(script_presets(script, config.scripts_dir)[preset].args.env_id, []).append((script, preset))
+    written = []
+    for env_id, keys in by_env.items():
+        fig, ax = plt.subplots(figsize=(7.5, 0.45 * len(keys) + 1.4))
+        for y, (script, preset) in enumerate(keys):
+            finals = [final_return(run, config.final_window) for run in runs[(script, preset)]]
+            low, high = iqm_interval(finals)
+            centre = float(iqm(finals))
+            best = best_of(preset, list(script_presets(script, config.scripts_dir))) is None
+            ax.errorbar(centre, y, xerr=[[centre - low], [high - centre]], fmt="o", capsize=3,
+                        color="black" if best else "tab:blue")
+        ax.set_yticks(range(len(keys)), [f"{s}:{p} ({len(runs[(s, p)])})" for s, p in keys], fontsize=8)
+        ax.invert_yaxis()
+        ax.set(xlabel=f"final return (last {config.final_window} episodes): IQM over seeds, 95% bootstrap interval",
+               title=f"{env_id}: every setting (seeds in brackets; black: a best setting)")
+        ax.title.set_fontsize(9)
+        ax.grid(alpha=0.3, axis="x")
+        written.append(save(fig, config.output, f"aggregate_{env_id}.png"))
+        plt.close(fig)
+    return written
+
+
 def save(fig, folder: str, name: str) -> str:
     path = os.path.join(folder, name)
     fig.tight_layout()
@@ -152,13 +184,28 @@ def save(fig, folder: str, name: str) -> str:
     return path
 
 
+# rl-baselines3-zoo's published figures for the -fast presets' algorithm and env: the mean +/- std
+# of the deterministic evaluation of the final policy, and the steps it trained for
+ZOO = {("ppo", "lunarlander-fast"): "242 +/- 32 (PPO, 1e6 steps)",
+       ("ppo_continuous", "bipedalwalker-fast"): "288 +/- 2 (PPO, 5e6 steps)",
+       ("ddqn", "lunarlander-fast"): "154 +/- 79 (DQN, 1e5 steps)"}
+
+
 def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
-    """One row per preset: seeds, final return (mean +/- std over seeds), steps, episodes, wall
-    seconds, SPS (the scripts' own, where they wrote it), and the wall seconds at which the 100-episode mean first reached the env's SOLVED level
-    (the mean over the seeds that reached it, and how many did)."""
+    """One row per preset: seeds, final return (mean +/- std over seeds; the interquartile mean
+    with its 95% stratified-bootstrap interval; for a variation, the probability that one of its
+    seeds beats one of its best setting's), the deterministic evaluation's return where the runs
+    evaluated (mean over seeds of each seed's mean), rl-baselines3-zoo's figure for the -fast
+    presets, steps, episodes, wall seconds, SPS (the scripts' own, where they wrote it), and the
+    wall seconds at which the 100-episode mean first reached the env's SOLVED level (the mean
+    over the seeds that reached it, and how many did)."""
     rows = []
     for (script, preset), seeds in sorted(runs.items()):
         finals = [final_return(run, config.final_window) for run in seeds]
+        low, high = iqm_interval(finals)
+        best = best_of(preset, list(script_presets(script, config.scripts_dir)))
+        best_finals = [final_return(run, config.final_window) for run in runs.get((script, best), [])]
+        evaluated = [float(np.mean(run.summary["eval_returns"])) for run in seeds if run.summary.get("eval_returns")]
         seconds = [run.summary.get("seconds", float("nan")) for run in seeds]
         sps = [run.summary["sps"] for run in seeds if "sps" in run.summary]
         env_id = script_presets(script, config.scripts_dir)[preset].args.env_id
@@ -168,6 +215,11 @@ def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
         rows.append({
             "script": script, "preset": preset, "env_id": env_id, "seeds": len(seeds),
             "final_return_mean": round(float(np.mean(finals)), 1), "final_return_std": round(float(np.std(finals)), 1),
+            "final_return_iqm": round(float(iqm(finals)), 1), "iqm_low": round(low, 1), "iqm_high": round(high, 1),
+            "p_improvement_over_best": round(probability_of_improvement(finals, best_finals), 2) if best_finals else "",
+            "eval_return_mean": round(float(np.mean(evaluated)), 1) if evaluated else "",
+            "eval_return_std": round(float(np.std(evaluated)), 1) if evaluated else "",
+            "seeds_evaluated": len(evaluated), "zoo": ZOO.get((script, preset), ""),
             "steps": int(np.mean([run.summary.get("global_step", run.steps[-1] if len(run.steps) else 0) for run in seeds])),
             "episodes": int(np.mean([len(run.returns) for run in seeds])),
             "wall_seconds": round(float(np.mean(seconds)), 1), "sps": int(np.mean(sps)) if sps else "",
@@ -184,6 +236,12 @@ def solved_text(row: dict) -> str:
     return f"{row['solved_at']:g}: {reached} ({row['seeds_solved']}/{row['seeds']} seeds)"
 
 
+def eval_text(row: dict) -> str:
+    if row["eval_return_mean"] == "":
+        return "-"
+    return f"{row['eval_return_mean']:.1f} +/- {row['eval_return_std']:.1f} ({row['seeds_evaluated']} seeds)"
+
+
 def write_table(rows: list[dict], folder: str) -> list[str]:
     os.makedirs(folder, exist_ok=True)
     csv_path, md_path = os.path.join(folder, "table.csv"), os.path.join(folder, "table.md")
@@ -191,10 +249,14 @@ def write_table(rows: list[dict], folder: str) -> list[str]:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["script"])
         writer.writeheader()
         writer.writerows(rows)
-    lines = ["| script | preset | env | seeds | final return (last 100 episodes) | steps | episodes | wall s "
-             "| SPS | s to reach the solved level |", "|-|-|-|-|-|-|-|-|-|-|"]
+    lines = ["| script | preset | env | seeds | final return (last 100 episodes) | IQM [95% interval] | P(beats best) "
+             "| evaluation return | rl-baselines3-zoo | steps | episodes | wall s | SPS | s to reach the solved level |",
+             "|-|-|-|-|-|-|-|-|-|-|-|-|-|-|"]
     lines += [f"| {r['script']} | {r['preset']} | {r['env_id']} | {r['seeds']} | "
-              f"{r['final_return_mean']:.1f} +/- {r['final_return_std']:.1f} | {r['steps']} | {r['episodes']} | "
+              f"{r['final_return_mean']:.1f} +/- {r['final_return_std']:.1f} | "
+              f"{r['final_return_iqm']:.1f} [{r['iqm_low']:.1f}, {r['iqm_high']:.1f}] | "
+              f"{r['p_improvement_over_best'] if r['p_improvement_over_best'] != '' else '-'} | {eval_text(r)} | "
+              f"{r['zoo'] or '-'} | {r['steps']} | {r['episodes']} | "
               f"{r['wall_seconds']:.0f} | {r['sps'] if r['sps'] != '' else '-'} | {solved_text(r)} |" for r in rows]
     with open(md_path, "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -206,7 +268,7 @@ def main(config: Config) -> list[str]:
     if not runs:
         fail("plot.py", f"no finished runs of {', '.join(config.sweeps)} under {config.runs_root}")
     make_folder("plot.py", config.output, "--output")
-    written = figures(runs, config) + write_table(table(runs, config), config.output)
+    written = figures(runs, config) + aggregate_figures(runs, config) + write_table(table(runs, config), config.output)
     for path in written:
         print(path)
     return written

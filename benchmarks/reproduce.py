@@ -75,6 +75,8 @@ class Config:
     """the folder that holds the sweeps (runs/ at the top of the repository)"""
     extra: str = ""
     """flags for every run, as one string after '=': --extra='--total-timesteps 20000'"""
+    eval_episodes: int = 10
+    """each run ends with this many deterministic episodes of its final policy (0: none; --extra overrides)"""
     scripts_dir: str = SCRIPTS_DIR
     """the folder of the scripts to run (a modified copy, say)"""
     log_lines: int = 15
@@ -101,6 +103,8 @@ def plan(config: Config) -> list[Job]:
         raise ValueError(f"--seeds must be at least 1, got {config.seeds}")
     if config.workers < 1:
         raise ValueError(f"--workers must be at least 1, got {config.workers}")
+    if config.eval_episodes < 0:
+        raise ValueError(f"--eval-episodes cannot be negative, got {config.eval_episodes}")
     entries = config.presets if config.presets is not None else default_presets(config.fast, config.scripts_dir)
     if config.presets is not None and config.fast:
         entries = entries + [e for e in default_presets(True, config.scripts_dir) if e.endswith("-fast") and e not in entries]
@@ -116,7 +120,8 @@ def plan(config: Config) -> list[Job]:
         check_flags(modules[script], script, preset, extra)
         for seed in range(1, config.seeds + 1):
             job_dir = os.path.join(sweep_dir, script, preset, f"seed-{seed}")
-            argv = [preset, "--seed", str(seed), "--torch-threads", "1", *extra]
+            argv = [preset, "--seed", str(seed), "--torch-threads", "1", "--eval-episodes", str(config.eval_episodes),
+                    *extra]
             jobs.append(Job(script, preset, seed, job_dir, argv))
     return jobs
 

@@ -1063,9 +1063,10 @@ def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
         pass
 
 
-def run_summary(run_dir: str, episodes: Episodes, global_step: int, sps: int, start_time: float, **fields) -> dict:
+def run_summary(run_dir: str, episodes: Episodes, global_step: int, sps: int, seconds: float, **fields) -> dict:
     """The run's plain values, which `main` returns and completed.json holds: steps, episodes and
-    their returns, the last and the best 100-episode means, SPS, seconds, and `fields`."""
+    their returns, the last and the best 100-episode means, SPS, the wall seconds of training
+    (the evaluation after it left out), and `fields`."""
     best_return, best_episode = best_recent_mean(episodes.returns)
     return {
         "run_dir": run_dir,
@@ -1079,7 +1080,7 @@ def run_summary(run_dir: str, episodes: Episodes, global_step: int, sps: int, st
         "best_recent_return_episode": best_episode,
         "best_recent_return_step": episodes.steps[best_episode - 1] if best_episode else 0,
         "sps": sps,
-        "seconds": time.perf_counter() - start_time,
+        "seconds": seconds,
         **fields,
     }
 
@@ -1395,7 +1396,8 @@ def main(args: Args) -> dict:
         print(f"\n{failure}; stopping the run at step {global_step}", file=sys.stderr)
     finally:
         # --- teardown: whatever stopped the loop, the log and the model are kept
-        sps = int(global_step / max(time.perf_counter() - start_time, 1e-9))
+        seconds = time.perf_counter() - start_time
+        sps = int(global_step / max(seconds, 1e-9))
         if sps_logged_at != global_step:  # once per step
             writer.add_scalar("charts/SPS", sps, global_step)
         progress.close()
@@ -1407,7 +1409,7 @@ def main(args: Args) -> dict:
 
     stopped = interrupted or failure is not None
     eval_returns = evaluate(agent, obs_rms, args, device, writer, run_dir, action_std) if args.eval_episodes and not stopped else None
-    summary = run_summary(run_dir, episodes, global_step, sps, start_time, updates=updates, interrupted=interrupted,
+    summary = run_summary(run_dir, episodes, global_step, sps, seconds, updates=updates, interrupted=interrupted,
                           failure=failure, model_path=model_path, eval_returns=eval_returns,
                           checkpoint=checkpoint_path, checkpoint_seconds=checkpoint_seconds,
                           resumed_at_step=restored["global_step"] if restored else None)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import claims
+import common
 from plot import Run
 
 
@@ -28,15 +29,15 @@ def test_metrics_on_hand_built_returns():
 
 
 @pytest.mark.parametrize("values, best, direction, verdict", [
-    ([1.0, 2.0, 3.0], [11.0, 12.0, 13.0], -1, "reproduced"),      # lower by 10, se 0.82
+    ([1.0, 2.0, 3.0], [11.0, 12.0, 13.0], -1, "reproduced"),      # every resampled difference lies in [-12, -8]
     ([1.0, 2.0, 3.0], [11.0, 12.0, 13.0], +1, "not reproduced"),
-    ([1.0, 5.0, 9.0], [2.0, 6.0, 10.0], -1, "inconclusive"),       # lower by 1, se 3.3
-    ([1.0], [2.0], -1, "inconclusive"),                            # one seed: no standard error
+    ([1.0, 5.0, 9.0], [2.0, 6.0, 10.0], -1, "inconclusive"),       # resampled differences from -9 to +7
+    ([1.0], [2.0], -1, "inconclusive"),                            # one seed: no spread to resample
 ])
-def test_against_best_needs_a_difference_beyond_its_standard_error(values, best, direction, verdict):
+def test_against_best_needs_the_whole_interval_of_the_difference_on_one_side(values, best, direction, verdict):
     found, why = claims.against_best(values, best, direction, "metric")
     assert found == verdict
-    assert why.startswith("metric: ") and "difference" in why
+    assert why.startswith("metric: IQM ") and "95% interval" in why and "probability of improvement" in why
 
 
 def test_against_zero_range_and_spread():
@@ -91,3 +92,32 @@ def test_a_second_run_rewrites_only_the_generated_block(tmp_path):
     text = open(path).read()
     assert text.startswith(claims.HEADER) and text.endswith("\nA note of ours.\n")
     assert text.count(claims.BEGIN) == 1 and "| 1 | ddqn | `cartpole` | c | **reproduced** | w |" in text
+
+
+# --- the statistics (benchmarks/common.py) on hand-computed cases ---------------------------------
+
+
+def test_the_interquartile_mean_drops_a_quarter_at_each_end():
+    assert common.iqm([1.0, 2.0, 3.0, 4.0, 100.0]) == 3.0          # floor(5 / 4) = 1 dropped at each end
+    assert common.iqm([5.0, 1.0, 8.0, 2.0, 7.0, 3.0, 6.0, 4.0]) == 4.5  # 2 dropped: the mean of 3, 4, 5, 6
+    assert common.iqm([1.0, 2.0, 3.0]) == 2.0                      # fewer than 4: the plain mean
+    np.testing.assert_array_equal(common.iqm(np.array([[1.0, 2.0, 3.0, 4.0, 100.0], [0.0, 0.0, 9.0, 9.0, 9.0]])),
+                                  [3.0, 6.0])
+
+
+def test_bootstrap_intervals_on_cases_counted_by_hand():
+    # two seeds 0 and 10: a resample's IQM (their mean) is 0, 5 or 10 with chances 1/4, 1/2, 1/4,
+    # so the 2.5th and 97.5th percentiles are 0 and 10
+    assert common.iqm_interval([0.0, 10.0]) == (0.0, 10.0)
+    assert common.iqm_interval([7.0, 7.0, 7.0]) == (7.0, 7.0)
+    low, high = common.iqm_interval([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert 1.0 <= low < common.iqm([1.0, 2.0, 3.0, 4.0, 5.0]) < high <= 5.0
+    assert common.difference_interval([10.0, 10.0], [0.0, 0.0]) == (10.0, 10.0)
+    assert common.iqm_interval([0.0, 10.0], seed=1) == common.iqm_interval([0.0, 10.0], seed=1)  # seeded
+
+
+def test_probability_of_improvement_counts_ties_half():
+    assert common.probability_of_improvement([3.0, 4.0], [1.0, 2.0]) == 1.0
+    assert common.probability_of_improvement([1.0, 2.0], [1.0, 2.0]) == 0.5   # (0.5 + 0 + 1 + 0.5) / 4
+    assert common.probability_of_improvement([2.0], [1.0, 2.0, 3.0]) == 0.5   # (1 + 0.5 + 0) / 3
+    assert common.probability_of_improvement([0.0], [1.0]) == 0.0

@@ -5,6 +5,7 @@ import dataclasses
 import json
 import os
 import re
+import sys
 
 import numpy as np
 import pytest
@@ -418,6 +419,41 @@ def test_an_infinite_reward_stops_the_run_naming_the_step(ddqn, tmp_path, capsys
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
     assert summary["model_path"] and not os.path.exists(summary["model_path"])  # a diverged network is not saved
     assert "charts/episodic_return" in scalar_tags(summary["run_dir"])
+
+
+@pytest.mark.parametrize("vector_mode", ["native", "envpool"])
+def test_cartpole_episodes_count_each_real_step_once(ddqn, tmp_path, vector_mode):
+    # CartPole pays 1 per step, so an episode's length equals its return unless an autoreset step
+    # (reward 0) were counted; the steps and the stored transitions are the real steps alone
+    summary = ddqn.main(short_args(ddqn, tmp_path, "--num-envs", "4", "--vector-mode", vector_mode))
+    events = read_events(summary["run_dir"])
+    returns = [event.value for event in events.Scalars("charts/episodic_return")]
+    lengths = [event.value for event in events.Scalars("charts/episodic_length")]
+    assert returns == lengths and len(returns) == summary["episodes"] > 4
+    assert sum(lengths) <= summary["global_step"] < sum(lengths) + 4 * 500
+    assert summary["objects"]["replay_buffer"].size == min(summary["global_step"], 1000)
+
+
+def test_evaluation_is_greedy_unless_asked_to_sample(ddqn, tmp_path):
+    # a Q network that prefers action 1 (paid 1 in ChoiceEnv) by a hair everywhere: greedy, every
+    # 5-step episode returns 5; epsilon-greedy at 1.0 acts at random
+    args = choice_args(ddqn, tmp_path, "--eval-episodes", "4")
+    q_network = ddqn.QNetwork(2, 2, 8)
+    with torch.no_grad():
+        for parameter in q_network.parameters():
+            parameter.zero_()
+        q_network.network[3].bias.copy_(torch.tensor([0.0, 0.01]))
+    writer = ddqn.SummaryWriter(str(tmp_path / "eval"))
+    assert ddqn.evaluate(q_network, args, torch.device("cpu"), writer, str(tmp_path)) == [5.0] * 4
+    sampled = dataclasses.replace(args, eval_stochastic=True, end_e=1.0)
+    assert ddqn.evaluate(q_network, sampled, torch.device("cpu"), writer, str(tmp_path)) != [5.0] * 4
+    writer.close()
+
+
+def test_a_missing_envpool_is_one_line(ddqn, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "envpool", None)  # `import envpool` now raises ImportError
+    assert_cli_error(ddqn, ["--vector-mode", "envpool"], '--vector-mode envpool needs EnvPool: pip install -e ".[envpool]"',
+                     capsys)
 
 
 def test_capture_video_writes_the_first_envs_episodes(ddqn, tmp_path):

@@ -185,11 +185,15 @@ def test_running_mean_std_matches_numpy(ppo):
 # --- the rollout on a hand-countable environment -------------------------------------------
 
 
-def test_autoreset_steps_are_no_transitions(ppo, tmp_path):
+@pytest.mark.parametrize("flags", [{}, {"norm_reward": True}, {"pipeline": True}, {"vector_mode": "async"}],
+                         ids=["sync", "norm-reward", "pipelined", "async"])
+def test_autoreset_steps_are_no_transitions(ppo, tmp_path, flags):
     # as in test_ddqn: env 0 (L=3) and env 1 (L=4) end episodes at vector steps 3, 7, 11 and 4, 9, 14;
-    # two updates of 7 vector steps each hold 11 + 12 real transitions
+    # two updates of 7 vector steps each hold 11 + 12 real transitions. --norm-reward scales what
+    # the critic learns, never the returns logged.
     args = dataclasses.replace(ppo.Args(), env_id=COUNTING_ENV_ID, num_envs=2, update_timesteps=14,
-                               total_timesteps=20, update_epochs=1, max_episode_steps=100, runs_dir=str(tmp_path))
+                               total_timesteps=20, update_epochs=1, max_episode_steps=100, runs_dir=str(tmp_path),
+                               **flags)
     summary = ppo.main(args)
     assert summary["updates"] == 2 and summary["global_step"] == 23
     assert summary["episode_returns"] == [6.0, 10.0, 6.0, 10.0, 6.0, 10.0]
@@ -371,6 +375,41 @@ def test_an_infinite_reward_stops_the_run_naming_the_step(ppo, tmp_path):
     assert state["global_step"] <= 400 and all(torch.isfinite(v).all() for v in state["agent"].values())
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
     assert not os.path.exists(summary["model_path"])  # a diverged agent is not saved
+
+
+@pytest.mark.parametrize("vector_mode", ["native", "envpool"])
+def test_cartpole_episodes_count_each_real_step_once(ppo, tmp_path, vector_mode):
+    # CartPole pays 1 per step: an episode's length equals its return unless an autoreset step were counted
+    summary = ppo.main(short_args(ppo, tmp_path, "--num-envs", "4", "--vector-mode", vector_mode,
+                                  "--update-timesteps", "400"))
+    events = read_events(summary["run_dir"])
+    returns = [event.value for event in events.Scalars("charts/episodic_return")]
+    lengths = [event.value for event in events.Scalars("charts/episodic_length")]
+    assert returns == lengths and len(returns) == summary["episodes"] > 4
+    assert sum(lengths) <= summary["global_step"] < sum(lengths) + 4 * 500
+
+
+def test_evaluation_is_greedy_unless_asked_to_sample(ppo, tmp_path):
+    # an actor that prefers action 1 (paid 1 in ChoiceEnv) by a hair: greedy, every 5-step episode
+    # returns 5; sampled, close to a fair coin
+    args = choice_args(ppo, tmp_path, "--eval-episodes", "4")
+    agent = ppo.Agent(2, 2, 8)
+    with torch.no_grad():
+        for parameter in agent.actor.parameters():
+            parameter.zero_()
+        agent.actor[-1].bias.copy_(torch.tensor([0.0, 0.01]))
+    writer = ppo.SummaryWriter(str(tmp_path / "eval"))
+    assert ppo.evaluate(agent, None, args, torch.device("cpu"), writer, str(tmp_path)) == [5.0] * 4
+    sampled = dataclasses.replace(args, eval_stochastic=True)
+    assert ppo.evaluate(agent, None, sampled, torch.device("cpu"), writer, str(tmp_path)) != [5.0] * 4
+    writer.close()
+
+
+def test_capture_video_writes_the_first_envs_episodes(ppo, tmp_path):
+    summary = ppo.main(short_args(ppo, tmp_path, "--total-timesteps", "300", "--update-timesteps", "100",
+                                  "--capture-video"))
+    videos = os.listdir(os.path.join(summary["run_dir"], "videos"))
+    assert "rl-video-episode-0.mp4" in videos and "rl-video-episode-1.mp4" in videos
 
 
 # --- --pipeline: a collector process beside the learner -------------------------------------------

@@ -272,6 +272,40 @@ def test_a_model_of_another_env_is_refused_in_one_line(ppo_continuous, tmp_path,
     assert_cli_error(ppo_continuous, ["--load-model", model], "trained on Pendulum-v1, not BipedalWalker-v3", capsys)
 
 
+def test_the_env_gets_the_sampled_action_clipped_to_its_bounds(ppo_continuous, tmp_path):
+    # a std of 100 samples actions far outside [-1, 1]; ChoiceEnv pays 1 - |a - 0.5|, at least -0.5
+    # for an action in its bounds (about -50 for an action of 50): the rollout stores the sample
+    # (its log-probability is of it) and the env is paid for the clipped action
+    args = choice_args(ppo_continuous, tmp_path, "--action-std-init", "100", "--action-std-min", "100")
+    agent = ppo_continuous.Agent(2, 1, 8, False, 100.0)
+    source = ppo_continuous.Serial(args, str(tmp_path), agent, np.random.SeedSequence(1), 2, 1)
+    rollout = source.next_rollout()
+    source.close(False)
+    assert np.abs(rollout.actions[rollout.real]).max() > 10
+    assert rollout.raw_rewards[rollout.real].min() >= -0.5
+
+
+def test_evaluation_takes_the_gaussians_mean_unless_asked_to_sample(ppo_continuous, tmp_path):
+    # an actor whose mean is 0.5 everywhere: ChoiceEnv pays 1 for it, 5 per 5-step episode
+    args = choice_args(ppo_continuous, tmp_path, "--eval-episodes", "3")
+    agent = ppo_continuous.Agent(2, 1, 8, False, 0.6)
+    with torch.no_grad():
+        for parameter in agent.actor.parameters():
+            parameter.zero_()
+        agent.actor[0][-1].bias.fill_(float(np.arctanh(0.5)))
+    writer = ppo_continuous.SummaryWriter(str(tmp_path / "eval"))
+    assert ppo_continuous.evaluate(agent, None, args, torch.device("cpu"), writer, str(tmp_path), 0.6) == \
+        pytest.approx([5.0] * 3)
+    sampled = dataclasses.replace(args, eval_stochastic=True)
+    assert max(ppo_continuous.evaluate(agent, None, sampled, torch.device("cpu"), writer, str(tmp_path), 0.6)) < 4.9
+    writer.close()
+
+
+def test_capture_video_writes_the_first_envs_episodes(ppo_continuous, tmp_path):
+    summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--capture-video"))
+    assert "rl-video-episode-0.mp4" in os.listdir(os.path.join(summary["run_dir"], "videos"))
+
+
 def test_ctrl_c_keeps_the_log(tmp_path):
     returncode, _, err, run_dir = interrupt_run("ppo_continuous", ["--env-id", "Pendulum-v1", "--save-model"],
                                                 tmp_path)

@@ -26,7 +26,8 @@ TINY_FLAGS = "--total-timesteps 300"
 
 
 def tiny_config(tmp_path, **changes) -> reproduce.Config:
-    fields = dict(sweep="tiny", presets=TINY, seeds=2, workers=2, runs_root=str(tmp_path / "runs"), extra=TINY_FLAGS)
+    fields = dict(sweep="tiny", presets=TINY, seeds=2, workers=2, runs_root=str(tmp_path / "runs"), extra=TINY_FLAGS,
+                  eval_episodes=2)
     return reproduce.Config(**{**fields, **changes})
 
 
@@ -54,13 +55,15 @@ def test_plan_gives_each_seed_its_folder_and_flags(tmp_path):
     assert [(job.preset, job.seed) for job in jobs] == [("cartpole", 1), ("cartpole", 2),
                                                         ("cartpole-buffer-500", 1), ("cartpole-buffer-500", 2)]
     assert jobs[1].job_dir == os.path.join(str(tmp_path / "runs"), "tiny", "ddqn", "cartpole", "seed-2")
-    assert jobs[1].argv == ["cartpole", "--seed", "2", "--torch-threads", "1", "--total-timesteps", "300"]
+    assert jobs[1].argv == ["cartpole", "--seed", "2", "--torch-threads", "1", "--eval-episodes", "2",
+                            "--total-timesteps", "300"]
 
 
 @pytest.mark.parametrize("changes, message", [
     (dict(presets=["ddqn:no-such-preset"]), "ddqn.py has no preset 'no-such-preset'"),
     (dict(presets=["dqn:cartpole"]), "is not script:preset"),
     (dict(seeds=0), "--seeds must be at least 1"),
+    (dict(eval_episodes=-1), "--eval-episodes cannot be negative"),
     (dict(extra="--buffer-size 0"), "rejects --extra='--buffer-size 0'"),
 ])
 def test_bad_sweeps_are_refused_before_any_run(tmp_path, changes, message):
@@ -103,17 +106,17 @@ def check_sweep_outputs(config, tmp_path):
     assert len(folders) == 4 and all(len(runs) == 1 for runs in folders.values())
     for job_dir, (run,) in folders.items():
         summary = json.load(open(os.path.join(job_dir, run, "completed.json")))
-        assert summary["global_step"] == 300 and not summary["interrupted"]
+        assert summary["global_step"] == 300 and not summary["interrupted"] and len(summary["eval_returns"]) == 2
         assert glob.glob(os.path.join(job_dir, run, "events.out.tfevents.*"))
         assert os.path.getsize(os.path.join(job_dir, reproduce.LOG_FILE)) > 0
     output = str(tmp_path / "figures")
     written = plot.main(plot.Config(sweeps=[config.sweep], runs_root=config.runs_root, output=output))
     assert {os.path.basename(p) for p in written} == {"ddqn_cartpole.png", "ddqn_cartpole-buffer-500.png",
-                                                      "table.md", "table.csv"}
+                                                      "aggregate_CartPole-v1.png", "table.md", "table.csv"}
     assert all(os.path.getsize(p) > 0 for p in written)
     rows = list(csv.DictReader(open(os.path.join(output, "table.csv"))))
-    assert [(r["preset"], r["seeds"], r["steps"]) for r in rows] == [("cartpole", "2", "300"),
-                                                                     ("cartpole-buffer-500", "2", "300")]
+    assert [(r["preset"], r["seeds"], r["steps"], r["seeds_evaluated"]) for r in rows] == [
+        ("cartpole", "2", "300", "2"), ("cartpole-buffer-500", "2", "300", "2")]
 
 
 def test_a_local_sweep_runs_resumes_and_plots(tmp_path):
@@ -252,10 +255,15 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
     rows = plot.table(runs, plot.Config(sweeps=["hand"], runs_root=str(tmp_path / "runs")))
     assert rows == [{"script": "ddqn", "preset": "cartpole", "env_id": "CartPole-v1", "seeds": 2,
                      "final_return_mean": round((99.5 + 10) / 2, 1), "final_return_std": round((99.5 - 10) / 2, 1),
+                     # two seeds: their IQM is their mean, and a resample's is 10, 54.75 or 99.5
+                     "final_return_iqm": 54.8, "iqm_low": 10.0, "iqm_high": 99.5, "p_improvement_over_best": "",
+                     "eval_return_mean": "", "eval_return_std": "", "seeds_evaluated": 0, "zoo": "",
                      "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5, "sps": "",
                      "solved_at": 475.0, "seeds_solved": 0, "seconds_to_solve": ""},
                     {"script": "ddqn", "preset": "cartpole-fast", "env_id": "CartPole-v1", "seeds": 1,
-                     "final_return_mean": 500.0, "final_return_std": 0.0, "steps": 75000, "episodes": 150,
+                     "final_return_mean": 500.0, "final_return_std": 0.0, "final_return_iqm": 500.0, "iqm_low": 500.0,
+                     "iqm_high": 500.0, "p_improvement_over_best": 1.0, "eval_return_mean": "", "eval_return_std": "",
+                     "seeds_evaluated": 0, "zoo": "", "steps": 75000, "episodes": 150,
                      "wall_seconds": 12.5, "sps": 6000, "solved_at": 475.0, "seeds_solved": 1,
                      "seconds_to_solve": 100.0}]
     assert [plot.solved_text(row) for row in rows] == ["475: never (0/2 seeds)", "475: 100 s (1/1 seeds)"]
@@ -268,6 +276,24 @@ def test_a_variation_names_the_hyperparameter_it_changes(ddqn, ppo):
     assert plot.describe(found) == "train_frequency=10 (best: 4)"
     found = plot.changes(ppo.PRESETS["lunarlander-actor-lr-3e-3"].args, ppo.PRESETS["lunarlander"].args)
     assert plot.describe(found) == "actor_learning_rate=0.003 (best: 0.0003)"
+
+
+def test_the_table_gives_iqm_intervals_the_chance_to_beat_the_best_and_evaluations(tmp_path):
+    sweep = tmp_path / "runs" / "hand"
+    for seed, final in enumerate([100.0, 200.0, 300.0, 400.0, 500.0], start=1):  # every episode returns `final`
+        write_returns(str(sweep / "ddqn" / "cartpole" / f"seed-{seed}" / "run"), np.full(100, final),
+                      np.arange(1, 101) * 10, sps=100, eval_returns=[final, final + 2.0])
+    for seed, final in enumerate([150.0, 250.0], start=1):
+        write_returns(str(sweep / "ddqn" / "cartpole-buffer-500" / f"seed-{seed}" / "run"), np.full(100, final),
+                      np.arange(1, 101) * 10, sps=100)
+    config = plot.Config(sweeps=["hand"], runs_root=str(tmp_path / "runs"), output=str(tmp_path / "out"))
+    best, variation = plot.table(common.load_sweeps(config.runs_root, config.sweeps), config)
+    assert best["final_return_iqm"] == 300.0  # the mean of 200, 300, 400
+    assert 100.0 <= best["iqm_low"] < 300.0 < best["iqm_high"] <= 500.0 and best["p_improvement_over_best"] == ""
+    assert best["eval_return_mean"] == 301.0 and best["seeds_evaluated"] == 5  # each seed's mean: final + 1
+    # 150 beats 100 only, 250 beats 100 and 200: 3 of the 10 pairs
+    assert variation["p_improvement_over_best"] == 0.3 and variation["eval_return_mean"] == ""
+    assert variation["final_return_iqm"] == 200.0
 
 
 def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_path):
@@ -342,17 +368,19 @@ def test_a_killed_sweep_takes_its_runs_with_it(tmp_path, backend, within):
     sweep = subprocess.Popen(sweep_command(tmp_path, "--sweep", "killed", "--presets", "ddqn:cartpole", "ppo:cartpole",
                                            "--seeds", "1", "--workers", "2", "--backend", backend, long_runs),
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    runs = wait_for_runs(sweep, 2)
-    everything = descendants(sweep.pid)  # with Ray: the local instance's processes too
-    sweep.kill()  # SIGKILL: no handler runs, as after an out-of-memory kill
-    sweep.wait()
+    everything = set()
     try:
+        runs = wait_for_runs(sweep, 2)
+        everything = descendants(sweep.pid)  # with Ray: the local instance's processes too
+        sweep.kill()  # SIGKILL: no handler runs, as after an out-of-memory kill
+        sweep.wait()
         assert_gone(runs, within=within)
         agents = {pid for pid in everything if re.search(r"ray::(DashboardAgent|RuntimeEnvAgent)", command_line(pid))}
         assert_gone(everything - agents, within=within)
-    finally:
-        for pid in everything & set(processes()):
+    finally:  # whatever failed, nothing of the sweep is left running
+        for pid in (everything | descendants(sweep.pid) | {sweep.pid}) & set(processes()):
             os.kill(pid, signal.SIGKILL)
+        sweep.wait()
 
 
 def outcome_counts(stdout: str) -> dict[str, int]:
@@ -365,7 +393,12 @@ def test_two_sweeps_of_one_name_run_each_run_once(tmp_path):
     command = sweep_command(tmp_path, "--sweep", "twice", "--presets", *TINY, "--seeds", "2", "--workers", "1",
                             "--extra=--total-timesteps 3000")
     sweeps = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    results = [sweep.communicate(timeout=300) for sweep in sweeps]
+    try:
+        results = [sweep.communicate(timeout=300) for sweep in sweeps]
+    finally:  # a sweep that hangs is killed, and its runs with it
+        for sweep in sweeps:
+            sweep.kill()
+            sweep.wait()
     assert [sweep.returncode for sweep in sweeps] == [0, 0], results
     counts = [outcome_counts(out) for out, _ in results]
     assert sum(c["ran"] for c in counts) == 4 and all(c["failed"] == 0 for c in counts), counts
