@@ -439,3 +439,12 @@ def test_a_job_whose_lock_is_held_is_running_elsewhere(tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_screenshots_need_a_browser_and_a_finished_sweep(tmp_path):
+    for argv, message in [(["--browser", "no-such-browser"], "no 'no-such-browser' on the PATH"),
+                          (["--browser", "sh", "--sweep", "none", "--runs-root", str(tmp_path)], "no finished runs of none")]:
+        result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "screenshots.py"), *argv],
+                                capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2 and result.stderr == f"screenshots.py: error: {message}" + (
+            " (Debian: apt-get install chromium)\n" if "PATH" in message else f" under {tmp_path}\n"), result.stderr
