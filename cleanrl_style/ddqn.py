@@ -70,7 +70,7 @@ class Args:
     load_model: str | None = None
     """evaluate this saved model (--save-model's file) for --eval-episodes episodes (10 if 0), without training"""
     checkpoint_frequency: int = 100_000
-    """environment steps between checkpoints into the run folder, plus one at the end (0: none; not with --pipeline)"""
+    """environment steps between checkpoints into the run folder, plus one at the end (0: none)"""
     resume: str | None = None
     """continue the run in this run folder from its checkpoint; other flags must match it, except the budgets"""
 
@@ -444,20 +444,39 @@ def allowed_gradient_steps(global_step: int, learning_from: int, train_frequency
     return 0 if learning_from < 0 else global_step // train_frequency - learning_from // train_frequency
 
 
+def rng_to_words(rng: np.random.Generator, out: np.ndarray) -> None:
+    """A PCG64 generator's state as six 64-bit words (its 128-bit state and increment, then its
+    buffered 32-bit draw), which cross processes in shared memory."""
+    state = rng.bit_generator.state
+    words = (state["state"]["state"] >> 64, state["state"]["state"], state["state"]["inc"] >> 64,
+             state["state"]["inc"], state["has_uint32"], state["uinteger"])
+    out[:] = [word & (2**64 - 1) for word in words]
+
+
+def rng_state_from_words(words: np.ndarray) -> dict:
+    w = [int(word) for word in words]
+    return {"bit_generator": "PCG64", "state": {"state": w[0] << 64 | w[1], "inc": w[2] << 64 | w[3]},
+            "has_uint32": w[4], "uinteger": w[5]}
+
+
 EPISODE_LOG = 4096  # finished episodes the actor may be ahead of the learner's log; it waits beyond
 
 
 class SharedState:
     """What the actor and the learner tell each other, in anonymous shared memory (`shared_zeros`):
-    counters, the published weights with their version, and a ring of finished episodes."""
+    counters, the published weights with their version, a ring of finished episodes, and for a
+    checkpoint the actor's random streams and which envs autoreset next."""
 
     COUNTERS = ("global_step", "learning_from", "buffer_pos", "buffer_size", "episodes", "episodes_logged",
-                "gradient_steps", "weights_begun", "weights_version", "acting_version", "actor_done", "stop")
+                "gradient_steps", "weights_begun", "weights_version", "acting_version", "actor_done", "stop",
+                "pause", "paused")
 
-    def __init__(self, num_parameters: int):
+    def __init__(self, num_parameters: int, num_envs: int):
         self.counters = shared_zeros((len(self.COUNTERS),), np.int64)
         self.counters[self.COUNTERS.index("learning_from")] = -1
         self.weights = shared_zeros((num_parameters,), np.float32)
+        self.streams = shared_zeros((2, 6), np.uint64)  # the exploration and action-space streams (`rng_to_words`)
+        self.autoreset = shared_zeros((num_envs,), bool)
         self.phase_seconds = shared_zeros((2,), np.float64)  # the actor's seconds in the env and in acting
         self.episode_returns = shared_zeros((EPISODE_LOG,), np.float64)
         self.episode_lengths = shared_zeros((EPISODE_LOG,), np.int64)
@@ -477,6 +496,13 @@ class SharedState:
         self["weights_begun"] = version
         write_weights(q_network, self.weights)
         self["weights_version"] = version
+
+    def actor_streams(self) -> dict[str, np.random.Generator]:
+        """Generators in the states the actor wrote last, as the serial loop's checkpoint holds them."""
+        generators = {"explore": np.random.default_rng(), "action_space": np.random.default_rng()}
+        for words, generator in zip(self.streams, generators.values()):
+            generator.bit_generator.state = rng_state_from_words(words)
+        return generators
 
     def take_weights(self, q_network: nn.Module, staging: np.ndarray) -> bool:
         """Copy newer published weights into `q_network`; False where there are none, or where the
@@ -503,16 +529,26 @@ class Actor:
     gradient steps due (`allowed_gradient_steps`), the actor when more than a vector step's worth
     are due and not yet taken. Epsilon, C and the learning start keep counting environment
     steps. The actor ignores Ctrl-C, which the learner handles, and the kernel kills it when the
-    learner dies."""
+    learner dies. For a checkpoint the learner pauses the actor (`pause`), which writes its
+    random streams and autoreset flags into the shared state and waits; a resumed actor starts
+    from the checkpoint's counters and streams."""
 
-    def __init__(self, args: Args, run_dir: str, q_network: QNetwork, rb: ReplayBuffer):
-        self.state = SharedState(sum(p.numel() for p in q_network.parameters()))
-        self.state.publish(q_network, 0)
+    def __init__(self, args: Args, run_dir: str, q_network: QNetwork, rb: ReplayBuffer, restored: dict | None = None):
+        self.state = SharedState(sum(p.numel() for p in q_network.parameters()), args.num_envs)
+        version = 0
+        if restored is not None:
+            version = restored["gradient_steps"]
+            for name, value in [("global_step", restored["global_step"]), ("gradient_steps", version),
+                                ("learning_from", restored.get("learning_from", -1)), ("buffer_pos", rb.pos),
+                                ("buffer_size", rb.size), ("episodes", len(restored["episodes"]["returns"])),
+                                ("episodes_logged", len(restored["episodes"]["returns"])), ("acting_version", version)]:
+                self.state[name] = value
+        self.state.publish(q_network, version)
         acting_network = copy.deepcopy(q_network).cpu()  # the actor never touches the learner's device
         context = multiprocessing.get_context("fork")  # the shared memory and the objects pass by inheritance
         self.connection, child_end = context.Pipe()
         self.process = context.Process(target=run_actor, name="actor", args=(
-            child_end, os.getpid(), args, run_dir, acting_network, rb, self.state))
+            child_end, os.getpid(), args, run_dir, acting_network, rb, self.state, restored))
         self.process.start()
         child_end.close()
 
@@ -529,6 +565,17 @@ class Actor:
             self.process.join(5)
             raise ActorFailed(f"the actor process died (exit code {self.process.exitcode})")
 
+    def pause(self) -> None:
+        """Stop the actor between two vector steps, its streams and flags written; return once it
+        waits (or has ended)."""
+        self.state["pause"] = 1
+        while not self.state["paused"] and not self.state["actor_done"]:
+            self.check()
+            time.sleep(0.0001)
+
+    def resume(self) -> None:
+        self.state["pause"] = 0
+
     def close(self) -> None:
         self.state["stop"] = 1
         self.process.join(30)
@@ -539,12 +586,14 @@ class Actor:
 
 
 def run_actor(connection, parent_pid: int, args: Args, run_dir: str, q_network: QNetwork, rb: ReplayBuffer,
-              state: SharedState) -> None:
+              state: SharedState, restored: dict | None = None) -> None:
     """The actor process: act, step, store, count episodes, take new weights; wait while the learner
-    is behind on the gradient steps due; stop at the episode or step budget or when told."""
+    is behind on the gradient steps due, or while it takes a checkpoint; stop at the episode or
+    step budget or when told. A resumed actor goes on from the checkpoint, as the serial loop does."""
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    envs, interrupted = None, False
+    envs, interrupted, streams = None, False, None
+    autoreset = np.zeros(args.num_envs, dtype=bool)
     try:
         envs = make_vector_env(args, run_dir)
         envs.action_space.seed(args.seed)
@@ -552,18 +601,31 @@ def run_actor(connection, parent_pid: int, args: Args, run_dir: str, q_network: 
         staging = np.empty_like(state.weights)
         explore_rng = np.random.default_rng(args.seed + 1)
         running_returns, running_lengths = np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=np.int64)
-        autoreset = np.zeros(args.num_envs, dtype=bool)
         timer = PhaseTimer("env", "act")
-        global_step = episodes = 0
-        epsilon = epsilon_at(0, args.start_e, args.end_e, args.epsilon_decay)
+        global_step, episodes = state["global_step"], state["episodes"]
+        epsilon = epsilon_at(episodes, args.start_e, args.end_e, args.epsilon_decay)
         slack = -(-args.num_envs // args.train_frequency) + 1  # the gradient steps one vector step makes due
-        obs, _ = envs.reset(seed=args.seed)
+        streams = {"explore": explore_rng, "action_space": envs.action_space.np_random}
+        obs, _ = envs.reset(seed=(args.seed + global_step) % 2**31)
+        if restored is not None:  # as the serial loop resumes: new episodes, the autoreset step they stand for
+            restore_random_streams(restored["random_streams"], streams)
+            if any(restored["autoreset"]):
+                epsilon_greedy(acting_q_network, obs, epsilon, explore_rng, envs.action_space)
         while episodes < args.total_episodes and global_step < args.total_timesteps:
             while (allowed_gradient_steps(global_step, state["learning_from"], args.train_frequency)
                    - state["gradient_steps"] > slack or episodes - state["episodes_logged"] >= EPISODE_LOG):
-                if state["stop"]:
+                if state["stop"] or state["pause"]:
                     break
                 time.sleep(0.0001)
+            if state["pause"]:  # a checkpoint: what only this process knows, then wait
+                for words, generator in zip(state.streams, streams.values()):
+                    rng_to_words(generator, words)
+                state.autoreset[:] = autoreset
+                state["paused"] = 1
+                while state["pause"] and not state["stop"]:
+                    time.sleep(0.0001)
+                state["paused"] = 0
+                continue
             if state["stop"]:
                 interrupted = True
                 break
@@ -602,34 +664,67 @@ def run_actor(connection, parent_pid: int, args: Args, run_dir: str, q_network: 
         except OSError:
             pass
     finally:
+        if streams is not None:  # for the checkpoint at the end
+            for words, generator in zip(state.streams, streams.values()):
+                rng_to_words(generator, words)
+            state.autoreset[:] = autoreset
         state["actor_done"] = 1
         if envs is not None:
             close_envs(envs, args.vector_mode, interrupted)
 
 
-def learn_beside_actor(actor: Actor, args: Args, q_network: QNetwork, target_network: QNetwork,
+def log_actor_episodes(state: SharedState, args: Args, episodes: Episodes, counts: dict, writer: SummaryWriter,
+                       progress: Progress, global_step: int, start_time: float) -> None:
+    """Log the episodes that the actor finished since the last call, in order."""
+    while counts["episodes"] < state["episodes"]:
+        slot = counts["episodes"] % EPISODE_LOG
+        episodes.record(float(state.episode_returns[slot]), int(state.episode_lengths[slot]),
+                        int(state.episode_steps[slot]), float(state.episode_ended_at[slot]))
+        counts["episodes"] += 1
+        state["episodes_logged"] = counts["episodes"]
+        writer.add_scalar("charts/epsilon", epsilon_at(counts["episodes"], args.start_e, args.end_e,
+                                                       args.epsilon_decay), int(state.episode_steps[slot]))
+        progress.update(counts["episodes"], global_step, episodes.recent_mean(),
+                        int(global_step / (time.perf_counter() - start_time)))
+
+
+def checkpoint_beside_actor(run_dir: str, args: Args, actor: Actor, counts: dict, episodes: Episodes,
+                            start_time: float, q_network: QNetwork, target_network: QNetwork,
+                            optimizer: torch.optim.Optimizer, rb: ReplayBuffer) -> None:
+    """--pipeline's checkpoint, with the actor paused (or ended) and its episodes logged: the
+    serial loop's, from the shared state, plus the step from which gradient steps fall due."""
+    state, started = actor.state, time.perf_counter()
+    check_finite({}, q_network, state["global_step"], counts["checkpoint"])
+    rb.pos, rb.size = state["buffer_pos"], state["buffer_size"]
+    counts["checkpoint"] = save_checkpoint(
+        run_dir, args, state["global_step"], counts["gradient_steps"], started - start_time, episodes,
+        state.autoreset.copy(), q_network, target_network, optimizer, rb, state.actor_streams(),
+        learning_from=state["learning_from"])
+    counts["checkpoint_seconds"].append(time.perf_counter() - started)
+
+
+def learn_beside_actor(actor: Actor, args: Args, run_dir: str, q_network: QNetwork, target_network: QNetwork,
                        optimizer: torch.optim.Optimizer, rb: ReplayBuffer, device: torch.device, episodes: Episodes,
                        timer: PhaseTimer, progress: Progress, writer: SummaryWriter, start_time: float,
                        counts: dict) -> None:
     """The learner's loop with --pipeline: log the episodes the actor finished, take the gradient
     steps that are due, sync the target network as their environment steps cross multiples of C,
-    publish the weights after each; `counts` holds the global and gradient steps as they grow."""
+    publish the weights after each, and every checkpoint_frequency env steps pause the actor for a
+    checkpoint; `counts` holds the global and gradient steps as they grow, and the checkpoints."""
     state = actor.state
-    logged_step = 0
+    logged_step = checkpointed_step = counts["global_step"]
     env_seconds = act_seconds = 0.0
     while True:
         finished = state["actor_done"]  # read first: once it is set, the step count is final
         global_step = state["global_step"]
-        while counts["episodes"] < state["episodes"]:
-            slot = counts["episodes"] % EPISODE_LOG
-            episodes.record(float(state.episode_returns[slot]), int(state.episode_lengths[slot]),
-                            int(state.episode_steps[slot]), float(state.episode_ended_at[slot]))
-            counts["episodes"] += 1
-            state["episodes_logged"] = counts["episodes"]
-            writer.add_scalar("charts/epsilon", epsilon_at(counts["episodes"], args.start_e, args.end_e,
-                                                           args.epsilon_decay), int(state.episode_steps[slot]))
-            progress.update(counts["episodes"], global_step, episodes.recent_mean(),
-                            int(global_step / (time.perf_counter() - start_time)))
+        log_actor_episodes(state, args, episodes, counts, writer, progress, global_step, start_time)
+        if args.checkpoint_frequency and steps_crossed(checkpointed_step, global_step, args.checkpoint_frequency):
+            actor.pause()
+            global_step = checkpointed_step = state["global_step"]
+            log_actor_episodes(state, args, episodes, counts, writer, progress, global_step, start_time)
+            checkpoint_beside_actor(run_dir, args, actor, counts, episodes, start_time, q_network, target_network,
+                                    optimizer, rb)
+            actor.resume()
         due = allowed_gradient_steps(global_step, state["learning_from"], args.train_frequency)
         if counts["gradient_steps"] < due:
             with timer("update"):
@@ -645,7 +740,9 @@ def learn_beside_actor(actor: Actor, args: Args, q_network: QNetwork, target_net
                 state.publish(q_network, counts["gradient_steps"])
                 state["gradient_steps"] = counts["gradient_steps"]
             if counts["gradient_steps"] % 100 == 0:
-                writer.add_scalar("losses/td_loss", loss.item(), step)
+                td_loss = loss.item()
+                check_finite({"td_loss": td_loss}, q_network, step, counts["checkpoint"])
+                writer.add_scalar("losses/td_loss", td_loss, step)
                 writer.add_scalar("losses/q_values", q_taken.item(), step)
         elif finished:
             break
@@ -1066,15 +1163,15 @@ def log_hparam_metrics(writer: SummaryWriter, summary: dict) -> None:
 
 def save_checkpoint(run_dir: str, args: Args, global_step: int, gradient_steps: int, seconds: float,
                     episodes: Episodes, autoreset: np.ndarray, q_network: QNetwork, target_network: QNetwork,
-                    optimizer: torch.optim.Optimizer, rb: ReplayBuffer, generators: dict) -> str:
+                    optimizer: torch.optim.Optimizer, rb: ReplayBuffer, generators: dict, **extra) -> str:
     """All that the serial loop needs to go on from this step: the networks, the optimizer, the
-    whole replay memory, every random stream, the counters and the finished episodes."""
+    whole replay memory, every random stream, the counters and the finished episodes (and `extra`)."""
     return write_checkpoint(run_dir, {
         "script": SCRIPT, "args": dataclasses.asdict(args), "global_step": global_step,
         "gradient_steps": gradient_steps, "seconds": seconds, "episodes": episodes.state(),
         "autoreset": autoreset.tolist(), "q_network": q_network.state_dict(),
         "target_network": target_network.state_dict(), "optimizer": optimizer.state_dict(),
-        "replay_buffer": rb.state(), "random_streams": random_streams(generators)})
+        "replay_buffer": rb.state(), "random_streams": random_streams(generators), **extra})
 
 
 def main(args: Args) -> dict:
@@ -1122,10 +1219,10 @@ def main(args: Args) -> dict:
     acting_q_network = NumpyQNetwork(q_network)
     rb = ReplayBuffer(args.buffer_size, obs_dim, args.seed, alloc=shared_zeros if args.pipeline else np.zeros)
     explore_rng = np.random.default_rng(args.seed + 1)
-    if args.pipeline:  # the actor process makes the envs and the acting copy of the network
-        envs, actor = None, Actor(args, run_dir, q_network, rb)
+    if args.pipeline:  # the actor process makes the envs and the acting copy of the network, once restored
+        envs = None
     else:
-        envs, actor = make_vector_env(args, run_dir), None
+        envs = make_vector_env(args, run_dir)
         envs.action_space.seed(args.seed)
     generators = {} if args.pipeline else {"explore": explore_rng, "action_space": envs.action_space.np_random}
 
@@ -1138,8 +1235,9 @@ def main(args: Args) -> dict:
     interrupted, failure, diverged, checkpoint_seconds = False, None, False, []  # the seconds of each checkpoint
     start_time = time.perf_counter() - (restored["seconds"] if restored else 0.0)
     episodes = Episodes(args.num_envs, writer, start_time)
-    # as --pipeline's learner counts them, and the step of the last SPS logged
-    counts = {"global_step": 0, "gradient_steps": 0, "episodes": 0, "sps_logged_at": -1}
+    # as --pipeline's learner counts them, the step of the last SPS logged, and its checkpoints
+    counts = {"global_step": 0, "gradient_steps": 0, "episodes": 0, "sps_logged_at": -1, "checkpoint": checkpoint_path,
+              "checkpoint_seconds": checkpoint_seconds}
     if restored:
         q_network.load_state_dict(restored["q_network"])
         target_network.load_state_dict(restored["target_network"])
@@ -1149,18 +1247,23 @@ def main(args: Args) -> dict:
         episodes.restore(restored["episodes"])
         global_step, gradient_steps = restored["global_step"], restored["gradient_steps"]
         autoreset = np.array(restored["autoreset"], dtype=bool)
+        counts.update(global_step=global_step, gradient_steps=gradient_steps, episodes=len(episodes.returns))
         print(f"resuming {run_dir} at step {global_step}, episode {len(episodes.returns)}", file=sys.stderr)
     epsilon = epsilon_at(len(episodes.returns), args.start_e, args.end_e, args.epsilon_decay)
+    actor = Actor(args, run_dir, q_network, rb, restored) if args.pipeline else None
 
     # a resumed run's envs start new episodes; the interrupted ones are dropped
     obs = None if args.pipeline else envs.reset(seed=(args.seed + global_step) % 2**31)[0]
-    if restored and autoreset.any():  # the vector step that gymnasium's autoreset would have spent on them
+    if restored and autoreset.any() and not args.pipeline:  # the step gymnasium's autoreset would spend on them
         epsilon_greedy(acting_q_network, obs, epsilon, explore_rng, envs.action_space)
         autoreset[:] = False
     try:
         if args.pipeline:
-            learn_beside_actor(actor, args, q_network, target_network, optimizer, rb, device, episodes, timer,
-                               progress, writer, start_time, counts)
+            learn_beside_actor(actor, args, run_dir, q_network, target_network, optimizer, rb, device, episodes,
+                               timer, progress, writer, start_time, counts)
+            if args.checkpoint_frequency:  # and one at the end
+                checkpoint_beside_actor(run_dir, args, actor, counts, episodes, start_time, q_network,
+                                        target_network, optimizer, rb)
         else:
             while len(episodes.returns) < args.total_episodes and global_step < args.total_timesteps:
                 # --- act: epsilon-greedy, each env exploring on its own draw
@@ -1229,6 +1332,7 @@ def main(args: Args) -> dict:
         if args.pipeline:
             actor.close()
             global_step, gradient_steps = actor.state["global_step"], counts["gradient_steps"]
+            checkpoint_path = counts["checkpoint"]
             rb.pos, rb.size = actor.state["buffer_pos"], actor.state["buffer_size"]
         else:
             close_envs(envs, args.vector_mode, interrupted)
@@ -1366,8 +1470,8 @@ def check_args(args: Args) -> None:
         raise ValueError("--learning-starts, --eval-episodes and --checkpoint-frequency cannot be negative")
     if not 0 <= args.seed < 2**31:
         raise ValueError(f"--seed must lie in [0, 2**31), got {args.seed}")
-    if args.resume and (args.pipeline or args.load_model):
-        raise ValueError("--resume continues a serial training run: not with --pipeline or --load-model")
+    if args.resume and args.load_model:
+        raise ValueError("--resume continues a training run: not with --load-model")
 
 
 def check_env(env_id: str) -> tuple[gym.Space, gym.Space]:

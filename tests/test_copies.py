@@ -12,11 +12,10 @@ IN_ALL_THREE = ["Preset", "make_env", "make_vector_env", "EnvPoolVectorEnv", "be
                 "read_weights", "die_with_parent", "CheckpointError", "Diverged", "read_file", "write_checkpoint",
                 "read_checkpoint", "resumed_args", "random_streams", "restore_random_streams", "keep_events_until",
                 "check_finite", "make_eval_env", "flag_value", "fail", "check_runs_dir", "check_memory", "write_hparams",
-                "log_hparam_metrics"]
+                "log_hparam_metrics", "rng_to_words", "rng_state_from_words"]
 IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "RunningMeanStd", "cut_value_weights", "discounted_returns",
                "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "explained_variance",
-               "Episodes", "Progress", "named", "CollectorFailed", "run_collector", "rng_to_words",
-               "rng_state_from_words", "save_checkpoint"]
+               "Episodes", "Progress", "named", "CollectorFailed", "run_collector", "save_checkpoint"]
 CONSTANTS = ["CHECKPOINT", "RESUMABLE", "BY_EPISODE", "HPARAM_METRICS"]
 
 

@@ -380,6 +380,19 @@ def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ddqn, tmp_path, checkpoi
                                                    tmp_path, 40, checkpoint_at, "q_network", exact)
 
 
+def test_a_pipelined_run_resumes_from_its_checkpoint(ddqn, tmp_path):
+    # the actor and the learner take their steps in an order the machine decides, so the resumed run
+    # is checked as a resumed one, not against an uninterrupted one step for step
+    assert_resume_goes_on_as_the_uninterrupted_run(
+        ddqn, lambda runs_dir, *flags: choice_args(ddqn, runs_dir, "--pipeline", *flags), tmp_path, 40, 20, "q_network",
+        exact=False)
+
+
+def test_a_killed_pipelined_run_resumes_from_its_checkpoint(tmp_path):
+    assert_a_killed_run_resumes("ddqn", ["cartpole-fast", "--pipeline", "--total-timesteps", "60000",
+                                         "--checkpoint-frequency", "10000"], tmp_path, 60000)
+
+
 def test_the_restored_replay_memory_equals_the_saved_one(ddqn, tmp_path):
     first = ddqn.main(choice_args(ddqn, tmp_path, "--buffer-size", "16"))  # 40 transitions wrapped in 16 slots
     again = ddqn.main(choice_args(ddqn, tmp_path, "--buffer-size", "16", "--resume", first["run_dir"]))
