@@ -257,13 +257,13 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
                      "final_return_mean": round((99.5 + 10) / 2, 1), "final_return_std": round((99.5 - 10) / 2, 1),
                      # two seeds: their IQM is their mean, and a resample's is 10, 54.75 or 99.5
                      "final_return_iqm": 54.8, "iqm_low": 10.0, "iqm_high": 99.5, "p_improvement_over_best": "",
-                     "eval_return_mean": "", "eval_return_std": "", "seeds_evaluated": 0, "zoo": "",
-                     "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5, "sps": "",
+                     "eval_return_mean": "", "eval_return_std": "", "seeds_evaluated": 0, "eval_returns_by_seed": "",
+                     "zoo": "", "steps": (1500 + 600) // 2, "episodes": 135, "wall_seconds": 12.5, "sps": "",
                      "solved_at": 475.0, "seeds_solved": 0, "seconds_to_solve": ""},
                     {"script": "ddqn", "preset": "cartpole-fast", "env_id": "CartPole-v1", "seeds": 1,
                      "final_return_mean": 500.0, "final_return_std": 0.0, "final_return_iqm": 500.0, "iqm_low": 500.0,
                      "iqm_high": 500.0, "p_improvement_over_best": 1.0, "eval_return_mean": "", "eval_return_std": "",
-                     "seeds_evaluated": 0, "zoo": "", "steps": 75000, "episodes": 150,
+                     "seeds_evaluated": 0, "eval_returns_by_seed": "", "zoo": "", "steps": 75000, "episodes": 150,
                      "wall_seconds": 12.5, "sps": 6000, "solved_at": 475.0, "seeds_solved": 1,
                      "seconds_to_solve": 100.0}]
     assert [plot.solved_text(row) for row in rows] == ["475: never (0/2 seeds)", "475: 100 s (1/1 seeds)"]
@@ -291,6 +291,7 @@ def test_the_table_gives_iqm_intervals_the_chance_to_beat_the_best_and_evaluatio
     assert best["final_return_iqm"] == 300.0  # the mean of 200, 300, 400
     assert 100.0 <= best["iqm_low"] < 300.0 < best["iqm_high"] <= 500.0 and best["p_improvement_over_best"] == ""
     assert best["eval_return_mean"] == 301.0 and best["seeds_evaluated"] == 5  # each seed's mean: final + 1
+    assert best["eval_returns_by_seed"] == "101.0 201.0 301.0 401.0 501.0"
     # 150 beats 100 only, 250 beats 100 and 200: 3 of the 10 pairs
     assert variation["p_improvement_over_best"] == 0.3 and variation["eval_return_mean"] == ""
     assert variation["final_return_iqm"] == 200.0
