@@ -1310,9 +1310,9 @@ def main(args: Args) -> dict:
                     timer.log(writer, global_step)
 
                 # --- checkpoint: every checkpoint_frequency env steps, and at the end
-                done = len(episodes.returns) >= args.total_episodes or global_step >= args.total_timesteps
-                if args.checkpoint_frequency and (done or steps_crossed(step_before, global_step,
-                                                                        args.checkpoint_frequency)):
+                if args.checkpoint_frequency and (steps_crossed(step_before, global_step, args.checkpoint_frequency)
+                                                  or len(episodes.returns) >= args.total_episodes
+                                                  or global_step >= args.total_timesteps):
                     started = time.perf_counter()
                     check_finite({}, q_network, global_step, checkpoint_path)
                     checkpoint_path = save_checkpoint(run_dir, args, global_step, gradient_steps,
