@@ -1,55 +1,98 @@
-"""The README's learning and performance tables quote committed results: every table row of its
-Learning results and Performance sections draws on a file under benchmarks/results/ that the row,
-or the last paragraph before its table, links, and every decimal figure of the row appears in one
-of those files. Regenerating a table without updating the README fails here. (Figures in the
-prose between the tables are not checked.)"""
+"""The README quotes committed results. In every section but the two that document the scripts
+(whose figures are settings, not measurements), every table row draws on a file under
+benchmarks/results/ that the row, or the last paragraph before its table, links; every paragraph
+or bullet of prose draws on the files it links and those of the table just above it. Each decimal
+figure, and each whole number of seconds, minutes, SPS, milliseconds, microseconds, percent or times, must
+stand in one of those files: regenerating a table without updating the README fails here, and so
+does a figure with no committed source. Targets (after <, >, <=, >=) and tolerances (within N)
+are no measurements and are left out."""
 
 import os
 import re
 
 from helpers import ROOT
 
-
-def section(text: str, title: str) -> str:
-    start = text.index(f"\n## {title}")
-    end = text.find("\n## ", start + 1)
-    return text[start:end if end > 0 else None]
-
-
-LINK = r"\]\((benchmarks/results/[^)#]+)\)"
+LINK = r"\]\((benchmarks/results/[^)#]+)(?:#[^)]*)?\)"  # a results file, an anchor in it allowed
+DECIMAL = r"(?<![\w.])-?\d+\.\d+(?![\w.])"
+UNIT = r" ?(?:s\b|SPS|ms|us\b|%|x\b| minutes?\b)"
+WITH_UNIT = rf"(?<![\w.,-])(?:\d{{1,3}}(?:,\d{{3}})+|\d+)(?={UNIT})"
+VERSION = r"(?:Python|torch|gymnasium|EnvPool|tensorboard) \d+(?:\.\d+)+"  # what it ran on, not what it measured
+BOUND = r"(?:[<>]=?|within) ?-?[\d,.]+"  # a target or a tolerance, not a measurement
 
 
-def rows_with_sources(text: str) -> list[tuple[str, list[str]]]:
-    """(row, the results files it draws on) for every Markdown table row: the files the row links,
-    or, for a row that links none, those that the last paragraph before its table links."""
-    found, current, last, lines = [], [], [], text.splitlines()
-    for i, line in enumerate(lines):
-        if line.startswith("|"):
-            if not (line.startswith("|-") or (i + 1 < len(lines) and lines[i + 1].startswith("|-"))):  # no header
-                above = current or last
-                found.append((line, re.findall(LINK, line) or [link for text in above for link in re.findall(LINK, text)]))
-        elif not line.strip():
-            last, current = (current or last), []
-        else:
-            current.append(line)
-    return found
-
-
-def test_every_decimal_in_a_sourced_table_row_is_in_its_source():
+def measured_sections() -> dict[str, str]:
+    """The README's '## ' sections by title, less the scripts' own (DDQN: ..., PPO: ...)."""
     with open(os.path.join(ROOT, "README.md")) as f:
-        readme = f.read()
-    rows = [row for title in ("Learning results", "Performance") for row in rows_with_sources(section(readme, title))]
-    assert len(rows) >= 30
-    unsourced = [row[:80] for row, links in rows if not links]
-    assert not unsourced, "table rows with no results file linked:\n" + "\n".join(unsourced)
+        text = f.read()
+    sections = re.split(r"\n## ", text)[1:]
+    return {part.split("\n", 1)[0]: part for part in sections if not part.startswith(("DDQN:", "PPO:"))}
+
+
+def quoted_parts(text: str) -> list[tuple[str, str, list[str]]]:
+    """(kind, text, the results files it draws on) for every table row ('row') and every paragraph
+    or bullet ('prose') outside code blocks, headings and images."""
+    parts, lines = [], text.splitlines() + [""]
+    paragraph, last_paragraph_links, table_links, in_code = [], [], [], False
+
+    def close_paragraph():
+        nonlocal paragraph, last_paragraph_links
+        if paragraph:
+            block = " ".join(paragraph)
+            parts.append(("prose", block, re.findall(LINK, block) + table_links))
+            last_paragraph_links = re.findall(LINK, block)
+        paragraph = []
+
+    for i, line in enumerate(lines):
+        if line.startswith("```"):
+            close_paragraph()
+            in_code = not in_code
+        elif in_code:
+            continue
+        elif line.startswith("|"):
+            if not paragraph and not lines[i - 1].startswith("|"):  # a table begins
+                table_links = []
+            close_paragraph()
+            header = line.startswith("|-") or lines[i + 1].startswith("|-")
+            if not header:
+                links = re.findall(LINK, line)
+                parts.append(("row", line, links or last_paragraph_links))
+                table_links += links or last_paragraph_links
+        elif line.startswith("#"):
+            close_paragraph()
+            table_links = []
+        elif not line.strip() or line.startswith("!["):
+            close_paragraph()
+        else:
+            if line.startswith("- "):
+                close_paragraph()
+            paragraph.append(line)
+    return parts
+
+
+def figures(text: str) -> list[str]:
+    text = re.sub(BOUND, "", re.sub(VERSION, "", re.sub(LINK, "", text)))
+    return re.findall(DECIMAL, text) + [n.replace(",", "") for n in re.findall(WITH_UNIT, text)]
+
+
+def quotes(sources: str, figure: str) -> bool:
+    """Whether the figure stands in the sources as a number of its own (12.5 is not in 112.5 or
+    12.54), a whole number with or without thousands separators."""
+    number = figure.lstrip("-")
+    spellings = {number, f"{int(number):,}"} if number.isdigit() else {number}
+    return any(re.search(rf"(?<![\d.]){re.escape(spelling)}(?![\d])", sources) for spelling in spellings)
+
+
+def test_every_measured_figure_is_in_a_file_it_links():
+    sections = measured_sections()
+    assert {"Learning results", "Performance", "Reproducing the study"} <= set(sections)
+    parts = [part for text in sections.values() for part in quoted_parts(text)]
+    assert sum(kind == "row" for kind, _, _ in parts) >= 30 and sum(kind == "prose" for kind, _, _ in parts) >= 30
     missing = []
-    for row, links in rows:
+    for kind, text, links in parts:
         sources = ""
-        for link in links:
+        for link in dict.fromkeys(links):
             with open(os.path.join(ROOT, link)) as f:
                 sources += f.read()
-        cells = row.split("|")[2:]  # the first cell names the preset or case, whose digits are no figures
-        for figure in re.findall(r"(?<![\w.])-?\d+\.\d+(?![\w.])", "|".join(cells)):
-            if figure not in sources:
-                missing.append(f"{figure} in: {row[:80]}")
-    assert not missing, "\n".join(missing)
+        quoted = "|".join(text.split("|")[2:]) if kind == "row" else text  # a row's first cell names its case
+        missing += [f"{figure} in: {text[:90]}" for figure in figures(quoted) if not quotes(sources, figure)]
+    assert not missing, "figures not in the files they link (or with none linked):\n" + "\n".join(missing)
