@@ -554,9 +554,8 @@ def test_a_killed_learner_takes_its_actor_with_it(tmp_path):
 # argmax), and the report's setting forgets after it learns (its own figure dips): on seeds 1-20
 # the last-100 mean ran from 167.2 to 500.0, so it decides nothing. Those seeds' best 100-episode
 # means were all 500.0 and 133 to 337 of their 500 episodes reached the 500-step limit
-# (benchmarks/results/learning_bars.md). An earlier build's seeds (another Adam kernel, which
-# rounds differently) went as low as 465.0 and 97, so the bars sit at 60% and a fifth of the
-# lowest here. Random play averages about 22 and never reaches 500.
+# (benchmarks/results/learning_bars.md), so the bars sit at 60% and a fifth of the lowest, room
+# for another machine's trajectories. Random play averages about 22 and never reaches 500.
 CARTPOLE_BEST_MEAN_BAR = 300
 CARTPOLE_FULL_EPISODES_BAR = 25
 
