@@ -238,8 +238,8 @@ def solved_text(row: dict) -> str:
 
 
 def eval_text(row: dict) -> str:
-    if row["eval_return_mean"] == "":
-        return "-"
+    if row["eval_return_mean"] == "":  # a sweep run with --eval-episodes 0, or of an earlier build
+        return "not evaluated"
     return f"{row['eval_return_mean']:.1f} +/- {row['eval_return_std']:.1f} ({row['seeds_evaluated']} seeds)"
 
 

@@ -295,6 +295,9 @@ def test_the_table_gives_iqm_intervals_the_chance_to_beat_the_best_and_evaluatio
     # 150 beats 100 only, 250 beats 100 and 200: 3 of the 10 pairs
     assert variation["p_improvement_over_best"] == 0.3 and variation["eval_return_mean"] == ""
     assert variation["final_return_iqm"] == 200.0
+    plot.write_table([best, variation], config.output)
+    best_row, variation_row = open(os.path.join(config.output, "table.md")).read().splitlines()[2:]
+    assert "| 301.0 +/- 141.4 (5 seeds) |" in best_row and "| not evaluated |" in variation_row
 
 
 def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_path):
