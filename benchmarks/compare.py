@@ -7,7 +7,8 @@
         --output results/pipeline
 
 For every preset the sweeps share: per sweep, the final return (the mean of the last 100
-episodes of each seed; mean +/- std over seeds), the best 100-episode mean, SPS, wall seconds, and
+episodes of each seed; mean +/- std over seeds), the best 100-episode mean, the deterministic
+evaluation of the final policies where the runs made one, SPS, wall seconds, and
 the wall seconds until the 100-episode mean first reached the env's solved level; then whether
 every seed of each later sweep ended within the first sweep's spread over seeds (its lowest to
 its highest final return), or above it. One figure per preset: every sweep's mean +/- std
@@ -63,10 +64,20 @@ def shared(sweeps: list[dict]) -> list[tuple[str, str]]:
     return sorted(set.intersection(*(set(sweep) for sweep in sweeps)))
 
 
+def evaluation_text(runs) -> tuple[str, str]:
+    """The deterministic evaluation of the final policies: mean +/- std over seeds of each seed's
+    mean, and each seed's, or 'not evaluated' where no run evaluated."""
+    means = [float(np.mean(run.summary["eval_returns"])) for run in runs if run.summary.get("eval_returns")]
+    if not means:
+        return "not evaluated", "-"
+    return mean_std(means), ", ".join(f"{v:.1f}" for v in means)
+
+
 def rows(sweeps: list[dict], labels: list[str]) -> list[str]:
-    lines = ["| script:preset | run | seeds | final return (last 100) | best 100-episode mean | SPS | wall s "
-             "| s to reach solved (seeds) | seeds' final returns | against the first |",
-             "|-|-|-|-|-|-|-|-|-|-|"]
+    lines = ["| script:preset | run | seeds | final return (last 100) | best 100-episode mean | evaluation return "
+             "| SPS | wall s | s to reach solved (seeds) | seeds' final returns | seeds' evaluation returns "
+             "| against the first |",
+             "|-|-|-|-|-|-|-|-|-|-|-|-|"]
     for key in shared(sweeps):
         finals = [[final_return(run) for run in sweep[key]] for sweep in sweeps]
         for i, (sweep, label) in enumerate(zip(sweeps, labels)):
@@ -75,9 +86,10 @@ def rows(sweeps: list[dict], labels: list[str]) -> list[str]:
             best = [run.summary["best_recent_return"] for run in runs]
             sps = [run.summary["sps"] for run in runs]
             seconds = [run.summary["seconds"] for run in runs]
+            evaluation, evaluations = evaluation_text(runs)
             lines.append(f"| {key[0]}:{key[1]} | {label} | {len(runs)} | {mean_std(finals[i])} | {mean_std(best)} | "
-                         f"{np.mean(sps):.0f} | {np.mean(seconds):.0f} | {solved_text(runs, threshold)} | "
-                         f"{', '.join(f'{v:.1f}' for v in finals[i])} | "
+                         f"{evaluation} | {np.mean(sps):.0f} | {np.mean(seconds):.0f} | {solved_text(runs, threshold)} | "
+                         f"{', '.join(f'{v:.1f}' for v in finals[i])} | {evaluations} | "
                          f"{'-' if i == 0 else verdict(finals[0], finals[i])} |")
     return lines
 
