@@ -192,9 +192,10 @@ ZOO = {("ppo", "lunarlander-fast"): "242 +/- 32 (PPO, 1e6 steps)",
 
 
 def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
-    """One row per preset: seeds, final return (mean +/- std over seeds, each seed's; the interquartile mean
-    with its 95% stratified-bootstrap interval; for a variation, the probability that one of its
-    seeds beats one of its best setting's), the deterministic evaluation's return where the runs
+    """One row per preset: seeds, final return (mean +/- std over seeds, and each seed's with its
+    best 100-episode mean as the script wrote it; the interquartile mean with its 95%
+    stratified-bootstrap interval; for a variation, the probability that one of its seeds beats
+    one of its best setting's), the deterministic evaluation's return where the runs
     evaluated (mean over seeds of each seed's mean), rl-baselines3-zoo's figure for the -fast
     presets, steps, episodes, wall seconds, SPS (the scripts' own, where they wrote it), and the
     wall seconds at which the 100-episode mean first reached the env's SOLVED level (the mean
@@ -216,6 +217,8 @@ def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
             "script": script, "preset": preset, "env_id": env_id, "seeds": len(seeds),
             "final_return_mean": round(float(np.mean(finals)), 1), "final_return_std": round(float(np.std(finals)), 1),
             "final_returns_by_seed": " ".join(f"{v:.1f}" for v in finals),
+            "best_means_by_seed": " ".join(f"{run.summary['best_recent_return']:.1f}" for run in seeds
+                                           if "best_recent_return" in run.summary),
             "final_return_iqm": round(float(iqm(finals)), 1), "iqm_low": round(low, 1), "iqm_high": round(high, 1),
             "p_improvement_over_best": round(probability_of_improvement(finals, best_finals), 2) if best_finals else "",
             "eval_return_mean": round(float(np.mean(evaluated)), 1) if evaluated else "",

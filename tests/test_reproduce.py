@@ -250,12 +250,12 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
     # one seed of another preset at 500 from the start, episode k ending k seconds in: its first
     # full 100-episode window closes at 100 s
     write_returns(str(sweep / "ddqn" / "cartpole-fast" / "seed-1" / "run"), np.full(150, 500.0),
-                  np.arange(1, 151) * 500, episode_seconds=np.arange(1.0, 151.0), sps=6000)
+                  np.arange(1, 151) * 500, episode_seconds=np.arange(1.0, 151.0), sps=6000, best_recent_return=500.0)
     runs = common.load_sweep(str(tmp_path / "runs"), "hand")
     rows = plot.table(runs, plot.Config(sweeps=["hand"], runs_root=str(tmp_path / "runs")))
     assert rows == [{"script": "ddqn", "preset": "cartpole", "env_id": "CartPole-v1", "seeds": 2,
                      "final_return_mean": round((99.5 + 10) / 2, 1), "final_return_std": round((99.5 - 10) / 2, 1),
-                     "final_returns_by_seed": "99.5 10.0",
+                     "final_returns_by_seed": "99.5 10.0", "best_means_by_seed": "",
                      # two seeds: their IQM is their mean, and a resample's is 10, 54.75 or 99.5
                      "final_return_iqm": 54.8, "iqm_low": 10.0, "iqm_high": 99.5, "p_improvement_over_best": "",
                      "eval_return_mean": "", "eval_return_std": "", "seeds_evaluated": 0, "eval_returns_by_seed": "",
@@ -263,6 +263,7 @@ def test_plot_reads_returns_and_computes_the_final_mean_and_the_bands(tmp_path):
                      "solved_at": 475.0, "seeds_solved": 0, "seconds_to_solve": ""},
                     {"script": "ddqn", "preset": "cartpole-fast", "env_id": "CartPole-v1", "seeds": 1,
                      "final_return_mean": 500.0, "final_return_std": 0.0, "final_returns_by_seed": "500.0",
+                     "best_means_by_seed": "500.0",
                      "final_return_iqm": 500.0, "iqm_low": 500.0,
                      "iqm_high": 500.0, "p_improvement_over_best": 1.0, "eval_return_mean": "", "eval_return_std": "",
                      "seeds_evaluated": 0, "eval_returns_by_seed": "", "zoo": "", "steps": 75000, "episodes": 150,
