@@ -30,16 +30,21 @@ def measured_sections() -> dict[str, str]:
 
 def quoted_parts(text: str) -> list[tuple[str, str, list[str]]]:
     """(kind, text, the results files it draws on) for every table row ('row') and every paragraph
-    or bullet ('prose') outside code blocks, headings and images."""
+    or bullet ('prose') outside code blocks, headings and images. A bullet also draws on the
+    files of the paragraph that introduces its list."""
     parts, lines = [], text.splitlines() + [""]
-    paragraph, last_paragraph_links, table_links, in_code = [], [], [], False
+    paragraph, last_paragraph_links, intro_links, table_links, in_code = [], [], [], [], False
 
     def close_paragraph():
-        nonlocal paragraph, last_paragraph_links
+        nonlocal paragraph, last_paragraph_links, intro_links
         if paragraph:
             block = " ".join(paragraph)
-            parts.append(("prose", block, re.findall(LINK, block) + table_links))
-            last_paragraph_links = re.findall(LINK, block)
+            links = re.findall(LINK, block)
+            bullet = block.startswith("- ")
+            parts.append(("prose", block, links + table_links + (intro_links if bullet else [])))
+            last_paragraph_links = links
+            if not bullet:
+                intro_links = links
         paragraph = []
 
     for i, line in enumerate(lines):
@@ -59,7 +64,7 @@ def quoted_parts(text: str) -> list[tuple[str, str, list[str]]]:
                 table_links += links or last_paragraph_links
         elif line.startswith("#"):
             close_paragraph()
-            table_links = []
+            table_links, intro_links = [], []
         elif not line.strip() or line.startswith("!["):
             close_paragraph()
         else:
@@ -96,3 +101,23 @@ def test_every_measured_figure_is_in_a_file_it_links():
         quoted = "|".join(text.split("|")[2:]) if kind == "row" else text  # a row's first cell names its case
         missing += [f"{figure} in: {text[:90]}" for figure in figures(quoted) if not quotes(sources, figure)]
     assert not missing, "figures not in the files they link (or with none linked):\n" + "\n".join(missing)
+
+
+def test_the_studys_reading_quotes_its_table_its_verdicts_and_the_files_it_links():
+    """REPRODUCTION.md's prose on the verdicts (what changed, and reading them) quotes the study's
+    table.md and table.csv, its own generated verdicts, and the results files it links."""
+    folder = os.path.join(ROOT, "benchmarks", "results", "report")
+    with open(os.path.join(folder, "REPRODUCTION.md")) as f:
+        text = f.read()
+    begin, end = "<!-- claims.py: begin -->", "<!-- claims.py: end -->"
+    sources = text[text.index(begin):text.index(end)]
+    linked = re.findall(r"\]\(([^):#]+\.(?:md|csv))(?:#[^)]*)?\)", text)
+    for name in dict.fromkeys(["table.md", "table.csv", *linked]):
+        with open(os.path.join(folder, name)) as f:
+            sources += f.read()
+    sections = {part.split("\n", 1)[0]: part for part in re.split(r"\n## ", text)[1:]}
+    parts = [part for title in ("What changed since the previous study sweep", "Reading them")
+             for kind, part, _ in quoted_parts(sections[title]) if kind == "prose"]
+    assert len(parts) >= 10
+    missing = [f"{figure} in: {part[:90]}" for part in parts for figure in figures(part) if not quotes(sources, figure)]
+    assert not missing, "figures of REPRODUCTION.md in none of its sources:\n" + "\n".join(missing)
