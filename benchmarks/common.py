@@ -167,6 +167,12 @@ def final_return(run: Run, window: int = 100) -> float:
     return float(np.mean(run.returns[-window:])) if len(run.returns) else float("nan")
 
 
+def evaluation_means(runs: list[Run]) -> list[float]:
+    """Each evaluated run's mean return over its final policy's deterministic episodes (runs
+    that did not evaluate are left out)."""
+    return [float(np.mean(run.summary["eval_returns"])) for run in runs if run.summary.get("eval_returns")]
+
+
 def mean_std(values: list[float]) -> str:
     """Mean +/- std over seeds (numpy's std, n in the denominator), as every table gives it."""
     return f"{np.mean(values):.1f} +/- {np.std(values):.1f}"

@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import RUNS_DIR, fail, final_return, load_sweep, make_folder, mean_std, script_presets, seconds_to_reach
+from common import (RUNS_DIR, evaluation_means, fail, final_return, load_sweep, make_folder, mean_std, script_presets,
+                    seconds_to_reach)
 from plot import SOLVED, X_LABELS, draw, save
 
 
@@ -67,7 +68,7 @@ def shared(sweeps: list[dict]) -> list[tuple[str, str]]:
 def evaluation_text(runs) -> tuple[str, str]:
     """The deterministic evaluation of the final policies: mean +/- std over seeds of each seed's
     mean, and each seed's, or 'not evaluated' where no run evaluated."""
-    means = [float(np.mean(run.summary["eval_returns"])) for run in runs if run.summary.get("eval_returns")]
+    means = evaluation_means(runs)
     if not means:
         return "not evaluated", "-"
     return mean_std(means), ", ".join(f"{v:.1f}" for v in means)

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import (RUNS_DIR, SCRIPTS_DIR, Run, fail, final_return, iqm, iqm_interval, load_sweeps, make_folder,
-                    probability_of_improvement, script_presets, seconds_to_reach, trailing_mean)
+from common import (RUNS_DIR, SCRIPTS_DIR, Run, evaluation_means, fail, final_return, iqm, iqm_interval, load_sweeps,
+                    make_folder, probability_of_improvement, script_presets, seconds_to_reach, trailing_mean)
 
 X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}
 TITLES = {"ddqn": "DDQN", "ppo": "PPO", "ppo_continuous": "PPO (continuous)"}
@@ -206,7 +206,7 @@ def table(runs: dict[tuple[str, str], list[Run]], config: Config) -> list[dict]:
         low, high = iqm_interval(finals)
         best = best_of(preset, list(script_presets(script, config.scripts_dir)))
         best_finals = [final_return(run, config.final_window) for run in runs.get((script, best), [])]
-        evaluated = [float(np.mean(run.summary["eval_returns"])) for run in seeds if run.summary.get("eval_returns")]
+        evaluated = evaluation_means(seeds)
         seconds = [run.summary.get("seconds", float("nan")) for run in seeds]
         sps = [run.summary["sps"] for run in seeds if "sps" in run.summary]
         env_id = script_presets(script, config.scripts_dir)[preset].args.env_id

@@ -2,10 +2,10 @@
 (whose figures are settings, not measurements), every table row draws on a file under
 benchmarks/results/ that the row, or the last paragraph before its table, links; every paragraph
 or bullet of prose draws on the files it links and those of the table just above it. Each decimal
-figure, and each whole number of seconds, minutes, SPS, milliseconds, microseconds, percent or times, must
-stand in one of those files: regenerating a table without updating the README fails here, and so
-does a figure with no committed source. Targets (after <, >, <=, >=) and tolerances (within N)
-are no measurements and are left out."""
+figure, and each whole number of seconds, minutes, SPS, milliseconds, microseconds, percent or
+times, must stand in one of those files, sign included: regenerating a table without updating the
+README fails here, and so does a figure with no committed source. Targets (after <, >, <=, >=)
+and tolerances (within N) are no measurements and are left out."""
 
 import os
 import re
@@ -13,7 +13,7 @@ import re
 from helpers import ROOT
 
 LINK = r"\]\((benchmarks/results/[^)#]+)(?:#[^)]*)?\)"  # a results file, an anchor in it allowed
-DECIMAL = r"(?<![\w.])-?\d+\.\d+(?![\w.])"
+DECIMAL = r"(?<![\w.])(?<![A-Za-z]-)-?\d+\.\d+(?![\w.])"  # not the 0.05 of a name like end-e-0.05
 UNIT = r" ?(?:s\b|SPS|ms|us\b|%|x\b| minutes?\b)"
 WITH_UNIT = rf"(?<![\w.,-])(?:\d{{1,3}}(?:,\d{{3}})+|\d+)(?={UNIT})"
 VERSION = r"(?:Python|torch|gymnasium|EnvPool|tensorboard) \d+(?:\.\d+)+"  # what it ran on, not what it measured
@@ -80,11 +80,19 @@ def figures(text: str) -> list[str]:
 
 
 def quotes(sources: str, figure: str) -> bool:
-    """Whether the figure stands in the sources as a number of its own (12.5 is not in 112.5 or
-    12.54), a whole number with or without thousands separators."""
-    number = figure.lstrip("-")
+    """Whether the figure stands in the sources as a number of its own (12.5 is not in 112.5,
+    12.54 or -12.5), a whole number with or without thousands separators."""
+    sign, number = ("-", figure[1:]) if figure.startswith("-") else ("(?<!-)", figure)
     spellings = {number, f"{int(number):,}"} if number.isdigit() else {number}
-    return any(re.search(rf"(?<![\d.]){re.escape(spelling)}(?![\d])", sources) for spelling in spellings)
+    return any(re.search(rf"(?<![\d.]){sign}{re.escape(spelling)}(?![\d])", sources) for spelling in spellings)
+
+
+def read_all(paths) -> str:
+    text = ""
+    for path in dict.fromkeys(paths):
+        with open(path) as f:
+            text += f.read()
+    return text
 
 
 def test_every_measured_figure_is_in_a_file_it_links():
@@ -94,10 +102,7 @@ def test_every_measured_figure_is_in_a_file_it_links():
     assert sum(kind == "row" for kind, _, _ in parts) >= 30 and sum(kind == "prose" for kind, _, _ in parts) >= 30
     missing = []
     for kind, text, links in parts:
-        sources = ""
-        for link in dict.fromkeys(links):
-            with open(os.path.join(ROOT, link)) as f:
-                sources += f.read()
+        sources = read_all(os.path.join(ROOT, link) for link in links)
         quoted = "|".join(text.split("|")[2:]) if kind == "row" else text  # a row's first cell names its case
         missing += [f"{figure} in: {text[:90]}" for figure in figures(quoted) if not quotes(sources, figure)]
     assert not missing, "figures not in the files they link (or with none linked):\n" + "\n".join(missing)
@@ -112,9 +117,7 @@ def test_the_studys_reading_quotes_its_table_its_verdicts_and_the_files_it_links
     begin, end = "<!-- claims.py: begin -->", "<!-- claims.py: end -->"
     sources = text[text.index(begin):text.index(end)]
     linked = re.findall(r"\]\(([^):#]+\.(?:md|csv))(?:#[^)]*)?\)", text)
-    for name in dict.fromkeys(["table.md", "table.csv", *linked]):
-        with open(os.path.join(folder, name)) as f:
-            sources += f.read()
+    sources += read_all(os.path.join(folder, name) for name in ["table.md", "table.csv", *linked])
     sections = {part.split("\n", 1)[0]: part for part in re.split(r"\n## ", text)[1:]}
     parts = [part for title in ("What changed since the previous study sweep", "Reading them")
              for kind, part, _ in quoted_parts(sections[title]) if kind == "prose"]
