@@ -24,7 +24,8 @@ import numpy as np
 import torch
 import tyro
 
-from common import check_cases, load_script, make_folder
+from cleanrl_style.plumbing.checkpoints import CHECKPOINT
+from common import check_cases, make_folder, script_module
 
 # script:preset and the environment steps it runs (DDQN: at least its replay memory's capacity)
 CASES = {"ddqn:cartpole": 20_000, "ddqn:lunarlander": 20_000, "ddqn:lunarlander-fast": 60_000,
@@ -44,12 +45,12 @@ class Config:
 
 def measure(name: str, preset: str, steps: int) -> dict:
     """One run of `steps` steps with 5 checkpoints and the final one; its checkpoint costs."""
-    script = load_script(name)
+    script = script_module(name)
     with tempfile.TemporaryDirectory() as runs_dir:
         flags = [preset, "--total-timesteps", str(steps), "--checkpoint-frequency", str(steps // 5), "--runs-dir",
                  runs_dir, "--torch-threads", "1"] + (["--total-episodes", "1000000"] if name == "ddqn" else [])
-        summary = script.main(script.cli(flags))
-        size = os.path.getsize(os.path.join(summary["run_dir"], script.CHECKPOINT))
+        summary = script.main(*script.cli(flags))
+        size = os.path.getsize(os.path.join(summary["run_dir"], CHECKPOINT))
     seconds = summary["checkpoint_seconds"]
     default = script.Args.checkpoint_frequency
     return {"case": f"{name}:{preset}", "steps": summary["global_step"], "checkpoints": len(seconds),

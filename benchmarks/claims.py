@@ -26,7 +26,8 @@ from typing import Callable
 import numpy as np
 import tyro
 
-from common import (RUNS_DIR, Run, difference_interval, fail, final_return, iqm, iqm_interval, iqm_text, load_sweeps,
+from cleanrl_style.plumbing.runfolder import Run
+from common import (RUNS_DIR, difference_interval, fail, final_return, iqm, iqm_interval, iqm_text, load_sweeps,
                     make_folder, mean_std, probability_of_improvement, trailing_mean)
 
 REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")

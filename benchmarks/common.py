@@ -1,45 +1,35 @@
-"""What the benchmarks share: the scripts (loaded as modules, named in 'script:preset' cases),
-the one way to read runs back (a run folder's TensorBoard events and completed.json, a sweep's
-finished runs), the summaries every table uses, and the one way to stop on bad input."""
+"""What the benchmarks share: the scripts (named in 'script:preset' cases), a sweep's finished runs
+(each read with the package's run-folder reader, cleanrl_style/plumbing/runfolder.py), the
+summaries every table uses, and the one way to stop on bad input."""
 
 from __future__ import annotations
 
 import functools
 import glob
+import importlib
 import importlib.util
 import itertools
-import json
 import os
 import sys
-from dataclasses import dataclass, field
 from types import ModuleType
 
 import numpy as np
+
+from cleanrl_style.plumbing.checks import check_runs_dir
+from cleanrl_style.plumbing.cli import fail, refusals
+from cleanrl_style.plumbing.runfolder import COMPLETED, Run, read_run
 
 _fresh_count = itertools.count()
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS_DIR = os.path.join(ROOT, "cleanrl_style")
 RUNS_DIR = os.path.join(ROOT, "runs")  # the sweeps' home, wherever the benchmarks are started from
 SCRIPTS = ("ddqn", "ppo", "ppo_continuous")
-RETURN_TAG = "charts/episodic_return"
-
-
-def fail(prog: str, message: str) -> None:
-    """Bad input: one line on stderr and exit status 2, before anything runs."""
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    sys.exit(2)
 
 
 def make_folder(prog: str, path: str, flag: str) -> str:
     """Make the folder `path` (given by `flag`) unless it exists, or fail in one line."""
-    try:
-        os.makedirs(path, exist_ok=True)
-    except FileExistsError:
-        fail(prog, f"{flag} {path} is a file, not a folder")
-    except OSError as error:
-        fail(prog, f"{flag} {path}: cannot make the folder ({error.strerror})")
-    if not os.access(path, os.W_OK | os.X_OK):
-        fail(prog, f"{flag} {path}: the folder is not writable")
+    with refusals(prog):
+        check_runs_dir(path, flag)
     return path
 
 
@@ -59,20 +49,19 @@ def check_cases(prog: str, cases: list[str]) -> list[tuple[str, str]]:
             name, preset = parse_case(entry)
         except ValueError as error:
             fail(prog, str(error))
-        if preset not in load_script(name).PRESETS:
+        if preset not in script_module(name).PRESETS:
             fail(prog, f"{name}.py has no preset '{preset}'")
         pairs.append((name, preset))
     return pairs
 
 
-def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) -> ModuleType:
-    """Import cleanrl_style/<name>.py (the scripts are files, not a package); `fresh` gives a
-    module object of its own that a benchmark may patch, and is implied by another directory."""
-    fresh = fresh or os.path.abspath(directory) != SCRIPTS_DIR
-    if name in sys.modules and not fresh:
-        return sys.modules[name]
-    # a fresh module is registered under a name of its own: dataclasses look their module up
-    module_name = f"{name}__fresh{next(_fresh_count)}" if fresh else name
+def script_module(name: str, directory: str = SCRIPTS_DIR) -> ModuleType:
+    """The script `name` ("ppo") as a module: cleanrl_style.<name>, or the file <directory>/<name>.py
+    of a modified copy, loaded as a module of its own."""
+    if os.path.abspath(directory) == SCRIPTS_DIR:
+        return importlib.import_module(f"cleanrl_style.{name}")
+    # registered under a name of its own: dataclasses look their module up
+    module_name = f"{name}__copy{next(_fresh_count)}"
     spec = importlib.util.spec_from_file_location(module_name, os.path.join(directory, f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     sys.modules[module_name] = module
@@ -82,59 +71,17 @@ def load_script(name: str, fresh: bool = False, directory: str = SCRIPTS_DIR) ->
 
 @functools.lru_cache(maxsize=None)
 def script_presets(name: str, directory: str = SCRIPTS_DIR) -> dict:
-    """The PRESETS of <directory>/<name>.py, {name: Preset(description, args, from_report)}, imported once."""
-    return load_script(name, fresh=True, directory=directory).PRESETS
+    """The PRESETS of the script `name` in `directory`, {name: Preset(description, args, from_report)}."""
+    return script_module(name, directory).PRESETS
 
 
-# --- reading runs back ---------------------------------------------------------------------
-
-
-@dataclass
-class Run:
-    """One finished run: its returns in the order the episodes ended, with the env step and
-    the wall seconds at which each ended, and the script's summary (completed.json)."""
-
-    returns: np.ndarray
-    steps: np.ndarray
-    seconds: np.ndarray
-    summary: dict = field(default_factory=dict)
-
-
-def read_events(run_dir: str):
-    """Every scalar and tensor event of a run folder, through tensorboard's own reader."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0, "tensors": 0})  # 0: keep every event
-    accumulator.Reload()
-    return accumulator
-
-
-def read_run(run_dir: str) -> Run:
-    """Read a run folder's episodic returns with tensorboard's own event reader. The seconds are
-    the script's own (completed.json's episode_seconds, from its start) where it wrote them, else
-    the events' wall times from the first event's."""
-    accumulator = read_events(run_dir)
-    events = accumulator.Scalars(RETURN_TAG) if RETURN_TAG in accumulator.Tags()["scalars"] else []
-    start = accumulator.FirstEventTimestamp() if events else 0.0
-    summary = {}
-    if os.path.exists(os.path.join(run_dir, "completed.json")):
-        with open(os.path.join(run_dir, "completed.json")) as f:
-            summary = json.load(f)
-    seconds = summary.get("episode_seconds")
-    if seconds is None or len(seconds) != len(events):
-        seconds = [e.wall_time - start for e in events]
-    return Run(
-        returns=np.array([e.value for e in events], dtype=np.float64),
-        steps=np.array([e.step for e in events], dtype=np.int64),
-        seconds=np.array(seconds, dtype=np.float64),
-        summary=summary,
-    )
+# --- a sweep's runs ------------------------------------------------------------------------------
 
 
 def load_sweep(runs_root: str, sweep: str) -> dict[tuple[str, str], list[Run]]:
     """{(script, preset): [Run per finished seed]} of a sweep; unfinished runs are left out."""
     runs: dict[tuple[str, str], list[Run]] = {}
-    pattern = os.path.join(glob.escape(os.path.join(runs_root, sweep)), "*", "*", "seed-*", "*", "completed.json")
+    pattern = os.path.join(glob.escape(os.path.join(runs_root, sweep)), "*", "*", "seed-*", "*", COMPLETED)
     for marker in sorted(glob.glob(pattern)):
         run_dir = os.path.dirname(marker)
         preset_dir = os.path.dirname(os.path.dirname(run_dir))

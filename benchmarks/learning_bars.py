@@ -28,7 +28,8 @@ import numpy as np
 import tyro
 
 import reproduce
-from common import RUNS_DIR, load_script, read_run
+from cleanrl_style.plumbing.runfolder import best_recent_mean, read_run
+from common import RUNS_DIR
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 FULL_LENGTH = 500  # CartPole-v1's time limit; its reward is 1 a step, so a return of 500 is a full episode
@@ -61,10 +62,9 @@ class Config:
     """path prefix of the .md and .json written"""
 
 
-def seed_statistics(returns: np.ndarray, steps: np.ndarray, best_recent_mean) -> dict:
+def seed_statistics(returns: np.ndarray, steps: np.ndarray) -> dict:
     """What the learning tests check, for one run's episodic returns in the order they ended and
-    the global step at each end; `best_recent_mean` is the script's own function, so the figures
-    are the ones its summary gives."""
+    the global step at each end; the best mean is the one a run's summary gives."""
     best, episode = best_recent_mean(list(returns))
     return {
         "episodes": len(returns),
@@ -83,13 +83,11 @@ def measure(config: Config, case: Case) -> dict:
     jobs = reproduce.plan(sweep)
     if reproduce.print_outcome(reproduce.sweep(sweep, jobs), sweep) != 0:
         raise SystemExit(1)
-    script = case.preset.split(":")[0]
-    best_recent_mean = load_script(script).best_recent_mean
     statistics = {}
     for job in jobs:
         (run_dir,) = reproduce.completed_runs(job.job_dir)
         run = read_run(run_dir)
-        statistics[job.seed] = seed_statistics(run.returns, run.steps, best_recent_mean)
+        statistics[job.seed] = seed_statistics(run.returns, run.steps)
     return statistics
 
 

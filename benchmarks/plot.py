@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import (RUNS_DIR, SCRIPTS_DIR, Run, evaluation_means, fail, final_return, iqm, iqm_interval, load_sweeps,
+from cleanrl_style.plumbing.runfolder import Run
+from common import (RUNS_DIR, SCRIPTS_DIR, evaluation_means, fail, final_return, iqm, iqm_interval, load_sweeps,
                     make_folder, probability_of_improvement, script_presets, seconds_to_reach, trailing_mean)
 
 X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}

@@ -1,5 +1,5 @@
 """Reproduce the report's hyperparameter study: presets x seeds, each run a subprocess of its
-single-file script with its own flags, `--workers` at a time, on this machine or on Ray.
+script with its own flags, `--workers` at a time, on this machine or on Ray.
 
     python benchmarks/reproduce.py                            # every report preset, seeds 1-5
     python benchmarks/reproduce.py --fast                     # ... and the -fast presets beside them
@@ -16,6 +16,9 @@ folder when they finish, so running the same command again skips finished runs, 
 interrupted or killed run from the last checkpoint it wrote (--resume), and re-runs from the
 start one that left no checkpoint. Failures are listed at the end with their logs' last lines.
 `python benchmarks/plot.py --sweeps <sweep>` then draws the study's figures and table.
+A script imports its plumbing from the cleanrl_style package; a run is started with the folder
+above its scripts first on PYTHONPATH, so that a copy of cleanrl_style/ (--scripts-dir) runs with
+its own package, and a Ray task ships the package beside the script.
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ from typing import Callable, Literal
 
 import tyro
 
-from common import RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, load_script, make_folder, parse_case, script_presets
+from cleanrl_style.plumbing.runfolder import COMPLETED
+from common import RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, make_folder, parse_case, script_module, script_presets
 
 LOG_FILE = "log.txt"
 LOCK_FILE = "sweep.lock"
@@ -114,7 +118,7 @@ def plan(config: Config) -> list[Job]:
     for entry in entries:
         script, preset = parse_case(entry)
         if script not in modules:
-            modules[script] = load_script(script, fresh=True, directory=config.scripts_dir)
+            modules[script] = script_module(script, config.scripts_dir)
         if preset not in modules[script].PRESETS:
             raise ValueError(f"{script}.py has no preset '{preset}'; it has: {', '.join(modules[script].PRESETS)}")
         check_flags(modules[script], script, preset, extra)
@@ -159,7 +163,7 @@ def clear(folder: str, keep: set[str]) -> None:
 
 def completed_runs(job_dir: str) -> list[str]:
     """The run folders under job_dir that their script marked finished."""
-    return sorted(os.path.dirname(p) for p in glob.glob(os.path.join(glob.escape(job_dir), "*", "completed.json")))
+    return sorted(os.path.dirname(p) for p in glob.glob(os.path.join(glob.escape(job_dir), "*", COMPLETED)))
 
 
 _children: set[subprocess.Popen] = set()  # the runs in progress, to interrupt them on Ctrl-C
@@ -195,11 +199,14 @@ def run_script(script_path: str, argv: list[str], job_dir: str, resume: str | No
     os.makedirs(job_dir, exist_ok=True)
     start = time.perf_counter()
     resuming = ["--resume", os.path.join(job_dir, resume)] if resume else []
+    # the folder above the scripts first: a copy of cleanrl_style/ imports its own plumbing
+    above = os.path.dirname(os.path.dirname(os.path.abspath(script_path)))
+    path = os.pathsep.join([above, *filter(None, [os.environ.get("PYTHONPATH")])])
     with open(os.path.join(job_dir, LOG_FILE), "a" if resume else "w") as log:
         process = subprocess.Popen(
             [sys.executable, script_path, *argv, "--runs-dir", job_dir, *resuming],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env={**os.environ, **ONE_THREAD_ENV},
-            preexec_fn=die_with_the_sweep(),
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env={**os.environ, **ONE_THREAD_ENV, "PYTHONPATH": path}, preexec_fn=die_with_the_sweep(),
         )
         _children.add(process)
         try:
@@ -255,8 +262,8 @@ def loopback_only() -> None:
 
 
 class RayBackend:
-    """One Ray task per run. The task ships the single-file script's source and returns the run's
-    files, so the machines of a cluster need the same packages but no shared disk."""
+    """One Ray task per run. The task ships the script's source and its plumbing package's, and
+    returns the run's files, so the machines of a cluster need the same packages but no shared disk."""
 
     def __init__(self, config: Config):
         if not config.ray_address:
@@ -274,9 +281,8 @@ class RayBackend:
         self.jobs = {}
 
     def submit(self, job: Job):
-        with open(os.path.join(self.scripts_dir, f"{job.script}.py")) as f:
-            source = f.read()
-        ref = self.task.remote(f"{job.script}.py", source, job.argv, job.resume, job_files(job))
+        ref = self.task.remote(f"{job.script}.py", shipped_sources(self.scripts_dir, job.script), job.argv,
+                               job.resume, job_files(job))
         self.jobs[ref] = job
         return ref
 
@@ -318,18 +324,40 @@ def job_files(job: Job) -> dict[str, bytes]:
     return files
 
 
-def run_shipped(script_file: str, source: str, argv: list[str], resume: str | None = None,
+def shipped_sources(scripts_dir: str, script: str) -> dict[str, str]:
+    """The sources a Ray task runs, by path under a cleanrl_style/ folder: the script, and the plumbing
+    package beside it (a copy's own, or else the one this sweep imports)."""
+    import cleanrl_style.plumbing
+
+    package = os.path.join(scripts_dir, "plumbing")
+    if not os.path.isdir(package):
+        package = os.path.dirname(cleanrl_style.plumbing.__file__)
+    paths = {f"cleanrl_style/{script}.py": os.path.join(scripts_dir, f"{script}.py"),
+             "cleanrl_style/__init__.py": os.path.join(os.path.dirname(package), "__init__.py"),
+             **{f"cleanrl_style/plumbing/{name}": os.path.join(package, name)
+                for name in sorted(os.listdir(package)) if name.endswith(".py")}}
+    sources = {}
+    for relative, path in paths.items():
+        if os.path.exists(path):
+            with open(path) as f:
+                sources[relative] = f.read()
+    return sources
+
+
+def run_shipped(script_file: str, sources: dict[str, str], argv: list[str], resume: str | None = None,
                 files: dict[str, bytes] | None = None) -> tuple[int, float, dict[str, bytes]]:
-    """A Ray task: run a script from its source in a scratch folder, resuming the run shipped in
-    `files` if asked; return the exit code, the seconds and every file of the job folder, by path
-    relative to it."""
+    """A Ray task: run a script from its shipped sources (see `shipped_sources`) in a scratch folder,
+    resuming the run shipped in `files` if asked; return the exit code, the seconds and every file of
+    the job folder, by path relative to it."""
     import os
     import tempfile
 
     with tempfile.TemporaryDirectory() as scratch:
-        script_path = os.path.join(scratch, script_file)
-        with open(script_path, "w") as f:
-            f.write(source)
+        for relative, source in sources.items():
+            os.makedirs(os.path.dirname(os.path.join(scratch, relative)), exist_ok=True)
+            with open(os.path.join(scratch, relative), "w") as f:
+                f.write(source)
+        script_path = os.path.join(scratch, "cleanrl_style", script_file)
         job_dir = os.path.join(scratch, "job")
         for relative, data in (files or {}).items():
             os.makedirs(os.path.dirname(os.path.join(job_dir, relative)), exist_ok=True)
@@ -395,7 +423,7 @@ def known_durations(jobs: list[Job]) -> dict[str, list[float]]:
     seconds: dict[str, list[float]] = {}
     for job in jobs:
         for run in completed_runs(job.job_dir):
-            with open(os.path.join(run, "completed.json")) as f:
+            with open(os.path.join(run, COMPLETED)) as f:
                 seconds.setdefault(f"{job.script}:{job.preset}", []).append(float(json.load(f)["seconds"]))
     return seconds
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import tyro
 
+from cleanrl_style.plumbing.runfolder import COMPLETED
 from common import RUNS_DIR, fail, make_folder
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "screenshots")
@@ -89,7 +90,7 @@ def main(config: Config) -> list[str]:
     if shutil.which(config.browser) is None:
         fail("screenshots.py", f"no '{config.browser}' on the PATH (Debian: apt-get install chromium)")
     logdir = os.path.join(config.runs_root, config.sweep)
-    runs = [folder for folder, _, files in os.walk(logdir) if "completed.json" in files]
+    runs = [folder for folder, _, files in os.walk(logdir) if COMPLETED in files]
     if not runs:
         fail("screenshots.py", f"no finished runs of {config.sweep} under {config.runs_root}")
     make_folder("screenshots.py", config.output, "--output")

@@ -39,7 +39,9 @@ import numpy as np
 import torch
 import tyro
 
-from common import check_cases, load_script, make_folder, read_events
+from cleanrl_style.plumbing.envs import make_vector_env
+from cleanrl_style.plumbing.runfolder import read_events
+from common import check_cases, make_folder, script_module
 
 CASES = [
     "ddqn:cartpole", "ddqn:cartpole-fast", "ddqn:lunarlander-fast",
@@ -89,8 +91,7 @@ def case_args(script, preset: str, mode: str, num_envs: int, runs_dir: str, quic
     if hasattr(args, "update_timesteps") and args.update_timesteps % num_envs:
         return None
     try:
-        script.check_args(args)
-        script.check_vector_mode(args)
+        script.check(args)
     except ValueError:
         return None
     return args
@@ -98,7 +99,7 @@ def case_args(script, preset: str, mode: str, num_envs: int, runs_dir: str, quic
 
 def measure_ceiling(script, args, steps: int) -> float:
     """Env steps per second of the vector env alone, under random actions drawn beforehand."""
-    envs = script.make_vector_env(args, tempfile.gettempdir())
+    envs = make_vector_env(args, script.make_env, tempfile.gettempdir())
     envs.action_space.seed(args.seed)
     actions = [envs.action_space.sample() for _ in range(64)]
     envs.reset(seed=args.seed)
@@ -127,7 +128,7 @@ def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, f
     its last: PPO logs after every update, so the window is whole rollout + update cycles counted as
     vector steps x envs, as for the ceiling; DDQN logs every 1000 env steps, counted as it counts
     them (autoreset steps, which store nothing, left out)."""
-    script = load_script(name)
+    script = script_module(name)
     # a folder of its own: run folders are named to the second, and two short runs can share one
     args = dataclasses.replace(args, runs_dir=tempfile.mkdtemp(dir=args.runs_dir))
     if hasattr(args, "update_timesteps"):  # PPO: one warm-up cycle, then whole rollout + update cycles
@@ -157,8 +158,9 @@ def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, f
 def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
     """Milliseconds per gradient step: the script's (replay sampling, targets, loss, step) and a
     bare forward + backward + Adam step of the same network on a fixed batch of the same size."""
-    script = load_script("ddqn", fresh=True)
-    envs = script.make_vector_env(dataclasses.replace(args, num_envs=1, vector_mode="sync"), tempfile.gettempdir())
+    script = script_module("ddqn")
+    envs = make_vector_env(dataclasses.replace(args, num_envs=1, vector_mode="sync"), script.make_env,
+                           tempfile.gettempdir())
     obs_dim, n_actions = int(np.prod(envs.single_observation_space.shape)), int(envs.single_action_space.n)
     envs.close()
     rng = np.random.default_rng(0)
@@ -246,7 +248,7 @@ def main(config: Config) -> list[dict]:
     rows, floors = [], []
     runs_dir = tempfile.mkdtemp(prefix="throughput-runs-")
     for case, (name, preset) in zip(cases, pairs):
-        script = load_script(name)
+        script = script_module(name)
         for mode in config.vector_modes:
             for n in num_envs:
                 runs = [(pipeline, case_args(script, preset, mode, n, runs_dir, config.quick, pipeline))

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import tyro
 
-from common import check_cases, load_script, make_folder
+from common import check_cases, make_folder, script_module
 
 CASES = ["ddqn:cartpole", "ddqn:cartpole-fast", "ppo:lunarlander", "ppo:lunarlander-fast",
          "ppo_continuous:bipedalwalker-fast"]
@@ -61,20 +61,19 @@ class Case:
 
 
 def ppo_case(name: str, preset: str, quick: bool) -> Case:
-    script = load_script(name)
+    script = script_module(name)
     args = script.PRESETS[preset].args
     if quick:
         args = dataclasses.replace(args, update_timesteps=64, update_epochs=2, num_minibatches=2)
-    observation_space, action_space = script.check_env(args.env_id)
-    obs_dim = int(np.prod(observation_space.shape))
+    obs_dim, action_size = script.check(args)  # the number of actions, or the size of one
     n = args.update_timesteps
     obs = torch.randn(n, obs_dim)
     if name == "ppo":
-        agent = script.Agent(obs_dim, int(action_space.n), args.hidden_size)
-        actions = torch.randint(0, int(action_space.n), (n,))
+        agent = script.Agent(obs_dim, action_size, args.hidden_size)
+        actions = torch.randint(0, action_size, (n,))
         extra = ()
     else:
-        action_dim = int(np.prod(action_space.shape))
+        action_dim = action_size
         agent = script.Agent(obs_dim, action_dim, args.hidden_size, args.learn_std, args.action_std_init)
         actions = torch.randn(n, action_dim)
         extra = (args.action_std_init,)
@@ -91,7 +90,7 @@ def ppo_case(name: str, preset: str, quick: bool) -> Case:
 
 
 def ddqn_case(preset: str, quick: bool) -> Case:
-    script = load_script("ddqn")
+    script = script_module("ddqn")
     args = script.PRESETS[preset].args
     env = gym.make(args.env_id)
     obs_dim, n_actions = int(np.prod(env.observation_space.shape)), int(env.action_space.n)

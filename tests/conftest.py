@@ -1,14 +1,9 @@
+import importlib
 import os
-import sys
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from common import load_script  # noqa: E402
-from helpers import register_test_envs  # noqa: E402
+from helpers import register_test_envs
 
 DEFAULT_LEARNING_SEEDS = "1"
 
@@ -42,19 +37,22 @@ def pytest_generate_tests(metafunc):
         metafunc.parametrize("learning_seed", seeds, ids=[f"seed-{seed}" for seed in seeds])
 
 
+def script(name: str):
+    """cleanrl_style.<name>, with the test envs registered (a forked process inherits them)."""
+    register_test_envs()
+    return importlib.import_module(f"cleanrl_style.{name}")
+
+
 @pytest.fixture(scope="session")
 def ddqn():
-    register_test_envs()
-    return load_script("ddqn")
+    return script("ddqn")
 
 
 @pytest.fixture(scope="session")
 def ppo():
-    register_test_envs()
-    return load_script("ppo")
+    return script("ppo")
 
 
 @pytest.fixture(scope="session")
 def ppo_continuous():
-    register_test_envs()
-    return load_script("ppo_continuous")
+    return script("ppo_continuous")

@@ -22,7 +22,8 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from torch.utils.tensorboard import SummaryWriter
 
-import common  # benchmarks/, put on the path by conftest.py
+from cleanrl_style.plumbing import runfolder
+from cleanrl_style.plumbing.checkpoints import CheckpointError, read_checkpoint
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COUNTING_ENV_ID = "CountingEnv-v0"
@@ -158,7 +159,7 @@ def event_file(run_dir: str) -> str:
 def read_events(run_dir: str) -> EventAccumulator:
     """Every scalar and text event of a run (which must have written one event file)."""
     event_file(run_dir)
-    return common.read_events(run_dir)
+    return runfolder.read_events(run_dir)
 
 
 def scalar_tags(run_dir: str) -> set[str]:
@@ -312,7 +313,7 @@ def finish_run(process: subprocess.Popen, seen: list[str], runs_dir):
 
 
 def assert_a_killed_worker_stops_the_run(name: str, argv: list[str], runs_dir, worker: str) -> None:
-    """SIGKILL a --pipeline run's second process (`worker`: "collector" or "actor") once the run
+    """SIGKILL a --pipeline run's second process (`worker`: its name, "collector") once the run
     prints progress: the learner stops with one line and exit status 1, the log and the model
     kept, the run not marked finished, and no process or shared-memory entry left."""
     before = shared_memory_entries()
@@ -398,7 +399,7 @@ def assert_resume_goes_on_as_the_uninterrupted_run(script, make_args, runs_dir, 
     the interrupted ones dropped. Either way the curves continue and the run is marked done."""
     whole = script.main(make_args(runs_dir / "whole"))
     first = script.main(make_args(runs_dir / "part", "--total-timesteps", str(checkpoint_at)))
-    state, path = script.read_checkpoint(first["run_dir"])
+    state, path = read_checkpoint(first["run_dir"], script.SCRIPT.name)
     assert state["global_step"] == first["global_step"] >= checkpoint_at and path.endswith("checkpoint.pt")
     rest = script.main(make_args(runs_dir / "part", "--resume", first["run_dir"]))
     assert rest["run_dir"] == first["run_dir"] and rest["resumed_at_step"] == first["global_step"]
@@ -436,15 +437,15 @@ def assert_a_bad_checkpoint_falls_back_or_is_refused(script, make_args, runs_dir
     capsys.readouterr()
     with open(path, "r+b") as f:
         f.truncate(os.path.getsize(path) // 2)
-    state, used = script.read_checkpoint(first["run_dir"])
+    state, used = read_checkpoint(first["run_dir"], script.SCRIPT.name)
     assert used == path + ".previous" and state["global_step"] < first["global_step"]
     (line,) = capsys.readouterr().err.strip().splitlines()
     prog = os.path.basename(script.__file__)
     assert line.startswith(f"{prog}: {path} cannot be read (") and line.endswith("using the checkpoint before it")
     marker = runs_dir / "code-ran"
     torch.save({"script": prog, "payload": RunsCode(str(marker))}, path + ".previous")
-    with pytest.raises(script.CheckpointError, match="cannot be read .*no checkpoint before it"):
-        script.read_checkpoint(first["run_dir"])
+    with pytest.raises(CheckpointError, match="cannot be read .*no checkpoint before it"):
+        read_checkpoint(first["run_dir"], script.SCRIPT.name)
     assert not marker.exists()
 
 
@@ -493,7 +494,7 @@ def assert_presets_are_valid(script, prefix: str) -> None:
     """Every preset passes the script's checks, names its runs after its key, and says whether it
     is the report's both in its field (which the sweeps read) and in its description (the help)."""
     for name, preset in script.PRESETS.items():
-        script.check_args(preset.args)
+        script.check(preset.args)
         assert preset.description and preset.args.exp_name == f"{prefix}-{name}"
         assert preset.from_report != preset.description.startswith("beyond the report"), name
 
@@ -524,25 +525,24 @@ def assert_seed_determines_run(script, make_args, model_key: str) -> None:
     assert first["episode_returns"] != other["episode_returns"]
 
 
-ROLLOUT_CLOCKS = ("ended_at", "phase_seconds")  # wall-clock fields, which differ between any two runs
-
-
 def assert_pipeline_hands_over_serial_rollouts(script, args, agent, obs_dim: int, *action_dims) -> None:
     """With the weights held fixed, --pipeline's collector process hands over the rollouts that
-    the serial collection fills, field by field, with equal returns and advantages; only the
-    weights' version differs: one update behind after the first rollout."""
+    the serial collection fills, field by field (wall clocks aside), with the same collector state
+    and equal returns and advantages; only the weights' version differs: one update behind after
+    the first rollout."""
     seed = np.random.SeedSequence(args.seed)
     serial = script.Serial(args, args.runs_dir, agent, seed, obs_dim, *action_dims)
     pipeline = script.Pipeline(args, args.runs_dir, agent, seed, obs_dim, *action_dims)
     try:
         for version in range(3):
-            expected, handed = serial.next_rollout(), pipeline.next_rollout()
+            (expected, expected_report), (handed, handed_report) = serial.next_rollout(), pipeline.next_rollout()
             for field in dataclasses.fields(expected):
-                if field.name not in ROLLOUT_CLOCKS + ("policy_version",):
+                if field.name != "ended_at":
                     np.testing.assert_array_equal(getattr(handed, field.name), getattr(expected, field.name),
                                                   err_msg=field.name)
+            np.testing.assert_equal(handed_report["state"], expected_report["state"])
             assert expected.real.any() and not expected.real.all()  # episodes ended inside the rollouts
-            assert (int(expected.policy_version[0]), int(handed.policy_version[0])) == (version, max(version - 1, 0))
+            assert (expected_report["policy_version"], handed_report["policy_version"]) == (version, max(version - 1, 0))
             for a, b in zip(script.returns_and_advantages(expected, expected.last_values, args),
                             script.returns_and_advantages(handed, handed.last_values, args)):
                 np.testing.assert_array_equal(a, b)
@@ -558,10 +558,15 @@ def write_returns(run_dir, returns, steps, episode_seconds=None, **summary_field
     completed.json with 12.5 wall seconds, `episode_seconds` if given, and `summary_fields`."""
     writer = SummaryWriter(run_dir)
     for ret, step in zip(returns, steps):
-        writer.add_scalar(common.RETURN_TAG, ret, step)
+        writer.add_scalar(runfolder.RETURN_TAG, ret, step)
     writer.close()
     summary = {"global_step": int(steps[-1]), "seconds": 12.5, **summary_fields}
     if episode_seconds is not None:
         summary["episode_seconds"] = list(episode_seconds)
     with open(os.path.join(run_dir, "completed.json"), "w") as f:
         json.dump(summary, f)
+
+
+def cli_args(script, argv: list[str]):
+    """The Args that the script's command line makes of `argv` (the preset's name left out)."""
+    return script.cli(argv)[0]

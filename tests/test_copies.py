@@ -1,22 +1,18 @@
-"""The scripts are single files, so the code they share is written in each of them on purpose.
-These copies must stay word for word the same: a fix made to one copy fails here until it is made
-to all of them. (The maths that the PPO scripts share is also checked for equal outputs in
-test_ppo_continuous.py.)"""
+"""Each script holds its algorithm in full, so the algorithm code that two scripts share stands in
+each of them on purpose: the env factory in all three, and the returns, advantages, loss, numpy
+networks and pipeline order of the two PPO scripts. These copies must stay word for word the
+same: a fix made to one copy fails here until it is made to the others. Everything else that the
+scripts share is plumbing, written once in cleanrl_style/plumbing/. (The maths that the PPO
+scripts share is also checked for equal outputs in test_ppo_continuous.py.)"""
 
 import inspect
 
 import pytest
 
-IN_ALL_THREE = ["Preset", "make_env", "make_vector_env", "EnvPoolVectorEnv", "best_recent_mean", "PhaseTimer",
-                "close_envs", "run_summary", "mark_completed", "check_vector_mode", "shared_zeros", "write_weights",
-                "read_weights", "die_with_parent", "CheckpointError", "Diverged", "read_file", "write_checkpoint",
-                "read_checkpoint", "resumed_args", "random_streams", "restore_random_streams", "keep_events_until",
-                "check_finite", "make_eval_env", "flag_value", "fail", "check_runs_dir", "check_memory", "write_hparams",
-                "log_hparam_metrics", "rng_to_words", "rng_state_from_words"]
-IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "RunningMeanStd", "cut_value_weights", "discounted_returns",
-               "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "explained_variance",
-               "Episodes", "Progress", "named", "CollectorFailed", "run_collector", "save_checkpoint"]
-CONSTANTS = ["CHECKPOINT", "RESUMABLE", "BY_EPISODE", "HPARAM_METRICS"]
+IN_ALL_THREE = ["make_env"]
+IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "normalize_obs", "cut_value_weights", "discounted_returns",
+               "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "run_collector",
+               "checkpoint"]
 
 
 @pytest.mark.parametrize("name", IN_ALL_THREE)
@@ -30,6 +26,12 @@ def test_copies_in_the_two_ppo_scripts_are_the_same(ppo, ppo_continuous, name):
     assert inspect.getsource(getattr(ppo, name)) == inspect.getsource(getattr(ppo_continuous, name))
 
 
-@pytest.mark.parametrize("name", CONSTANTS)
-def test_shared_constants_are_the_same(ddqn, ppo, ppo_continuous, name):
-    assert getattr(ddqn, name) == getattr(ppo, name) == getattr(ppo_continuous, name)
+def test_no_plumbing_stands_in_a_script(ddqn, ppo, ppo_continuous):
+    """The definitions that two scripts share are the copies above: none of another kind is written twice."""
+    scripts = {"ddqn": ddqn, "ppo": ppo, "ppo_continuous": ppo_continuous}
+    sources = {name: {key: inspect.getsource(value) for key, value in vars(module).items()
+                      if (inspect.isfunction(value) or inspect.isclass(value)) and value.__module__ == module.__name__}
+               for name, module in scripts.items()}
+    shared = {key for a in sources for b in sources if a < b for key in sources[a]
+              if key in sources[b] and sources[a][key] == sources[b][key] and sources[a][key].count("\n") >= 6}
+    assert shared <= set(IN_ALL_THREE) | set(IN_BOTH_PPO), shared

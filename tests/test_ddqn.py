@@ -11,12 +11,16 @@ import numpy as np
 import pytest
 import torch
 
+from torch.utils.tensorboard import SummaryWriter
+
+from cleanrl_style.plumbing.checkpoints import read_checkpoint
+from cleanrl_style.plumbing.evaluation import evaluate
 from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
                      assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
                      assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run,
                      assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error, assert_gone,
                      assert_marked_completed, assert_presets_are_valid, assert_resume_goes_on_as_the_uninterrupted_run,
-                     assert_seed_determines_run, assert_time_shares, descendants, interrupt_run, read_events,
+                     assert_seed_determines_run, assert_time_shares, cli_args, descendants, interrupt_run, read_events,
                      run_from_shell, scalar_tags, shared_memory_entries, text_tags)
 
 TAGS = {
@@ -35,7 +39,7 @@ TAGS = {
 
 def short_args(ddqn, tmp_path, *flags):
     """A CartPole run of 1200 steps with 300 gradient steps: enough for every tag."""
-    return ddqn.cli(["cartpole", "--runs-dir", str(tmp_path), "--total-timesteps", "1200", *flags])
+    return cli_args(ddqn, ["cartpole", "--runs-dir", str(tmp_path), "--total-timesteps", "1200", *flags])
 
 
 # --- replay buffer ----------------------------------------------------------------------------
@@ -126,15 +130,6 @@ def test_steps_crossed_counts_every_multiple_in_a_jump(ddqn):
     assert ddqn.steps_crossed(5, 5, 4) == 0  # a step of autoresets only
 
 
-def test_best_recent_mean_finds_the_first_best_window(ddqn):
-    assert ddqn.best_recent_mean([0.0, 10.0, 20.0, 30.0, 0.0], window=3) == (20.0, 4)  # 10, 20, 30
-    assert ddqn.best_recent_mean([5.0, 1.0, 5.0, 1.0, 5.0], window=2) == (3.0, 2)  # ties: the first window
-    assert ddqn.best_recent_mean([500.0] * 3 + [9.0] * 5, window=3) == (500.0, 3)  # held, then forgotten
-    assert ddqn.best_recent_mean([1.0, 4.0], window=100) == (2.5, 2)  # fewer than a window: all of them
-    mean, episode = ddqn.best_recent_mean([], window=100)
-    assert np.isnan(mean) and episode == 0
-
-
 # --- the loop on a hand-countable environment -----------------------------------------------
 
 
@@ -152,7 +147,7 @@ def stored_transitions(rb):
 def test_autoreset_boundaries_match_a_hand_count(ddqn, tmp_path, vector_mode, pipeline):
     # env 0 (L=3) ends at vector steps 3, 7, 11; env 1 (L=4) at 4, 9, 14; each end is followed by
     # one autoreset step that is no transition. Six episodes end at step 14, after 11 + 12 transitions.
-    # With --pipeline the actor process stores them into the shared memory that the test reads.
+    # With --pipeline the collector process stores them into the shared memory that the test reads.
     summary = ddqn.main(counting_args(ddqn, tmp_path, vector_mode=vector_mode, pipeline=pipeline))
     assert summary["episode_returns"] == [6.0, 10.0, 6.0, 10.0, 6.0, 10.0]
     assert summary["global_step"] == 23
@@ -215,7 +210,7 @@ DIAGNOSES = {
 
 @pytest.mark.parametrize("preset", sorted(DIAGNOSES))
 def test_diagnosis_presets_change_one_field_of_the_lunarlander_setting(ddqn, preset):
-    args, best = ddqn.cli([preset]), ddqn.cli(["lunarlander"])
+    args, best = cli_args(ddqn, [preset]), cli_args(ddqn, ["lunarlander"])
     changed = {f.name: getattr(args, f.name) for f in dataclasses.fields(args)
                if f.name != "exp_name" and getattr(args, f.name) != getattr(best, f.name)}
     assert changed == DIAGNOSES[preset]
@@ -224,7 +219,7 @@ def test_diagnosis_presets_change_one_field_of_the_lunarlander_setting(ddqn, pre
 
 @pytest.mark.parametrize("preset", sorted(REPORT_PRESETS))
 def test_report_presets_parse_to_the_reports_values(ddqn, preset):
-    args = ddqn.cli([preset])
+    args = cli_args(ddqn, [preset])
     assert {name: getattr(args, name) for name in REPORT_PRESETS[preset]} == REPORT_PRESETS[preset]
 
 
@@ -236,7 +231,7 @@ def test_every_preset_is_known_and_valid(ddqn):
 
 def test_no_preset_means_cartpole_and_flags_override(ddqn):
     assert ddqn.cli([]) == ddqn.cli(["cartpole"])
-    args = ddqn.cli(["lunarlander-buffer-5000", "--buffer-size", "4096", "--no-double-q", "--seed", "7"])
+    args = cli_args(ddqn, ["lunarlander-buffer-5000", "--buffer-size", "4096", "--no-double-q", "--seed", "7"])
     assert (args.buffer_size, args.double_q, args.seed, args.env_id) == (4096, False, 7, "LunarLander-v3")
 
 
@@ -326,7 +321,7 @@ def test_same_seed_same_returns(ddqn, tmp_path):
 
 def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--eval-episodes", "3"))
-    loaded = ddqn.load_model(short_args(ddqn, tmp_path, "--load-model", summary["model_path"]), 4, 2)
+    loaded = ddqn.load_q_network(short_args(ddqn, tmp_path, "--load-model", summary["model_path"]), 4, 2)
     x = torch.randn(5, 4)
     torch.testing.assert_close(loaded(x), summary["objects"]["q_network"](x))
     assert len(summary["eval_returns"]) == 3
@@ -334,8 +329,8 @@ def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
     with open(os.path.join(summary["run_dir"], "completed.json")) as f:
         assert json.load(f)["eval_returns"] == pytest.approx(list(summary["eval_returns"]))
     # evaluated alone, the saved network acts as it did at the end of training: the same returns
-    evaluated = ddqn.main(short_args(ddqn, tmp_path / "eval", "--load-model", summary["model_path"],
-                                     "--eval-episodes", "3"))
+    evaluated = ddqn.evaluate_saved_model(short_args(ddqn, tmp_path / "eval", "--load-model", summary["model_path"],
+                                                     "--eval-episodes", "3"))
     assert evaluated["returns"] == summary["eval_returns"] and evaluated["deterministic"]
     with open(os.path.join(evaluated["run_dir"], "eval.json")) as f:
         assert json.load(f)["returns"] == summary["eval_returns"]
@@ -345,9 +340,9 @@ def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
 def test_eval_stochastic_explores_at_end_e(ddqn, tmp_path):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--total-timesteps", "50"))
     flags = ["--load-model", summary["model_path"], "--eval-episodes", "3"]
-    greedy = ddqn.main(short_args(ddqn, tmp_path / "a", *flags))
-    random_policy = ddqn.main(short_args(ddqn, tmp_path / "b", *flags, "--eval-stochastic", "--end-e", "1.0",
-                                         "--start-e", "1.0"))
+    greedy = ddqn.evaluate_saved_model(short_args(ddqn, tmp_path / "a", *flags))
+    random_policy = ddqn.evaluate_saved_model(short_args(ddqn, tmp_path / "b", *flags, "--eval-stochastic",
+                                                         "--end-e", "1.0", "--start-e", "1.0"))
     assert not random_policy["deterministic"] and random_policy["returns"] != greedy["returns"]
 
 
@@ -355,7 +350,7 @@ def test_a_model_of_another_env_or_script_is_refused_in_one_line(ddqn, ppo, tmp_
     model = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--total-timesteps", "50"))["model_path"]
     assert_cli_error(ddqn, ["lunarlander", "--load-model", model], "trained on CartPole-v1, not LunarLander-v3",
                      capsys)
-    ppo_model = ppo.main(ppo.cli(["cartpole", "--runs-dir", str(tmp_path / "ppo"), "--total-timesteps", "64",
+    ppo_model = ppo.main(*ppo.cli(["cartpole", "--runs-dir", str(tmp_path / "ppo"), "--total-timesteps", "64",
                                   "--update-timesteps", "32", "--save-model"]))["model_path"]
     assert_cli_error(ddqn, ["--load-model", ppo_model], "not a model saved by ddqn.py --save-model", capsys)
     torch.save({"script": "ddqn.py", "env_id": "CartPole-v1", "hidden_size": 64,
@@ -369,7 +364,7 @@ def test_a_model_of_another_env_or_script_is_refused_in_one_line(ddqn, ppo, tmp_
 
 def choice_args(ddqn, runs_dir, *flags):
     """ChoiceEnv (returns that depend on every random draw): 40 steps, a gradient step every 2."""
-    return ddqn.cli(["--env-id", CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "40",
+    return cli_args(ddqn, ["--env-id", CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "40",
                      "--max-episode-steps", "5", "--batch-size", "4", "--buffer-size", "30", "--train-frequency", "2",
                      "--target-network-frequency", "6", "--epsilon-decay", "0.7", *flags])
 
@@ -381,7 +376,7 @@ def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ddqn, tmp_path, checkpoi
 
 
 def test_a_pipelined_run_resumes_from_its_checkpoint(ddqn, tmp_path):
-    # the actor and the learner take their steps in an order the machine decides, so the resumed run
+    # the collector and the learner take their steps in an order the machine decides, so the resumed run
     # is checked as a resumed one, not against an uninterrupted one step for step
     assert_resume_goes_on_as_the_uninterrupted_run(
         ddqn, lambda runs_dir, *flags: choice_args(ddqn, runs_dir, "--pipeline", *flags), tmp_path, 40, 20, "q_network",
@@ -413,7 +408,7 @@ def test_resuming_with_other_flags_names_the_flag(ddqn, tmp_path, capsys):
     assert_cli_error(ddqn, ["--resume", first["run_dir"], "--learning-rate", "0.5"],
                      "--learning-rate is 0.5 but the checkpoint's run has 0.001", capsys)
     # the budgets may grow, and without a preset the flags are the checkpoint's
-    args = ddqn.cli(["--resume", first["run_dir"], "--total-timesteps", "60"])
+    args = cli_args(ddqn, ["--resume", first["run_dir"], "--total-timesteps", "60"])
     assert args.env_id == CHOICE_ENV_ID and args.batch_size == 4 and args.total_timesteps == 60
 
 
@@ -427,7 +422,7 @@ def test_an_infinite_reward_stops_the_run_naming_the_step(ddqn, tmp_path, capsys
                                     "--checkpoint-frequency", "100", "--save-model"))
     assert re.fullmatch(r"diverged at step \d+ \((td_loss (nan|inf)|a weight that is not finite)\); the last good checkpoint is .*checkpoint\.pt",
                         summary["failure"]), summary["failure"]
-    state, _ = ddqn.read_checkpoint(summary["run_dir"])
+    state, _ = read_checkpoint(summary["run_dir"], "ddqn.py")
     assert state["global_step"] <= 300 and all(torch.isfinite(v).all() for v in state["q_network"].values())
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
     assert summary["model_path"] and not os.path.exists(summary["model_path"])  # a diverged network is not saved
@@ -456,10 +451,12 @@ def test_evaluation_is_greedy_unless_asked_to_sample(ddqn, tmp_path):
         for parameter in q_network.parameters():
             parameter.zero_()
         q_network.network[3].bias.copy_(torch.tensor([0.0, 0.01]))
-    writer = ddqn.SummaryWriter(str(tmp_path / "eval"))
-    assert ddqn.evaluate(q_network, args, torch.device("cpu"), writer, str(tmp_path)) == [5.0] * 4
+    writer = SummaryWriter(str(tmp_path / "eval"))
+    greedy = evaluate(args, writer, str(tmp_path), *ddqn.evaluation_policy(q_network, args, torch.device("cpu")))
+    assert greedy == [5.0] * 4
     sampled = dataclasses.replace(args, eval_stochastic=True, end_e=1.0)
-    assert ddqn.evaluate(q_network, sampled, torch.device("cpu"), writer, str(tmp_path)) != [5.0] * 4
+    assert evaluate(sampled, writer, str(tmp_path), *ddqn.evaluation_policy(q_network, sampled, torch.device("cpu"))) \
+        != [5.0] * 4
     writer.close()
 
 
@@ -470,7 +467,7 @@ def test_a_missing_envpool_is_one_line(ddqn, capsys, monkeypatch):
 
 
 def test_capture_video_writes_the_first_envs_episodes(ddqn, tmp_path):
-    summary = ddqn.main(ddqn.cli(["--runs-dir", str(tmp_path), "--total-episodes", "2", "--capture-video"]))
+    summary = ddqn.main(*ddqn.cli(["--runs-dir", str(tmp_path), "--total-episodes", "2", "--capture-video"]))
     videos = os.listdir(os.path.join(summary["run_dir"], "videos"))
     assert {"rl-video-episode-0.mp4", "rl-video-episode-1.mp4"} <= set(videos)
 
@@ -489,23 +486,23 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
 
 
-# --- --pipeline: an actor process beside the learner ---------------------------------------------
+# --- --pipeline: a collector process beside the learner ---------------------------------------------
 
 
 def test_pipelined_run_holds_the_replay_ratio_and_logs_every_tag(ddqn, tmp_path):
     before = shared_memory_entries()
-    summary = ddqn.main(ddqn.cli(["cartpole-fast", "--pipeline", "--total-timesteps", "20000", "--save-model",
+    summary = ddqn.main(*ddqn.cli(["cartpole-fast", "--pipeline", "--total-timesteps", "20000", "--save-model",
                                   "--runs-dir", str(tmp_path)]))
     assert summary["failure"] is None and summary["global_step"] >= 20000
     assert TAGS | {"charts/policy_lag", "charts/replay_ratio"} <= scalar_tags(summary["run_dir"])
     events = read_events(summary["run_dir"])
-    # transitions sampled per env step: batch 64 every f=16 steps, 4; the learner and the actor
+    # transitions sampled per env step: batch 64 every f=16 steps, 4; the learner and the collector
     # each wait when they run ahead, so every log stays within 5% of it
     ratios = np.array([event.value for event in events.Scalars("charts/replay_ratio")])
     assert len(ratios) >= 10 and np.all(np.abs(ratios / 4.0 - 1) <= 0.05), ratios
-    # the actor takes the weights at every vector step; between two, the learner can take at most
+    # the collector takes the weights at every vector step; between two, the learner can take at most
     # the gradient steps it may run ahead (2 here) and those one vector step makes due (1), so a
-    # lag far above 3 means the weights stopped reaching the actor
+    # lag far above 3 means the weights stopped reaching the collector
     assert max(event.value for event in events.Scalars("charts/policy_lag")) <= 6
     by_episode = [event.step for event in events.Scalars("charts/episodic_return_by_episode")]
     assert by_episode == list(range(1, summary["episodes"] + 1))
@@ -516,11 +513,11 @@ def test_pipelined_run_holds_the_replay_ratio_and_logs_every_tag(ddqn, tmp_path)
     assert shared_memory_entries() <= before
 
 
-def test_an_env_that_raises_in_the_actor_stops_the_run(ddqn, tmp_path, capsys):
+def test_an_env_that_raises_in_the_collector_stops_the_run(ddqn, tmp_path, capsys):
     summary = ddqn.main(dataclasses.replace(short_args(ddqn, tmp_path, "--pipeline"), env_id=FAILING_ENV_ID))
-    assert summary["failure"] == "the actor process failed: RuntimeError: the simulator broke"
+    assert summary["failure"] == "the collector process failed: RuntimeError: the simulator broke"
     assert summary["global_step"] == 49  # the steps it took and stored before
-    assert "the actor process failed: RuntimeError: the simulator broke; stopping the run" in capsys.readouterr().err
+    assert "the collector process failed: RuntimeError: the simulator broke; stopping the run" in capsys.readouterr().err
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
     assert_gone(descendants(os.getpid()))
 
@@ -537,12 +534,12 @@ def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
     assert shared_memory_entries() <= before
 
 
-def test_a_killed_actor_stops_the_learner_with_one_line(tmp_path):
-    assert_a_killed_worker_stops_the_run("ddqn", ["cartpole-fast"], tmp_path, "actor")
+def test_a_killed_collector_stops_the_learner_with_one_line(tmp_path):
+    assert_a_killed_worker_stops_the_run("ddqn", ["cartpole-fast"], tmp_path, "collector")
 
 
-def test_a_killed_learner_takes_its_actor_with_it(tmp_path):
-    # the actor and its two env processes
+def test_a_killed_learner_takes_its_collector_with_it(tmp_path):
+    # the collector and its two env processes
     assert_a_killed_learner_takes_its_workers("ddqn", ["cartpole-fast", "--num-envs", "2", "--vector-mode", "async"],
                                              tmp_path, workers=3)
 
@@ -565,6 +562,6 @@ def test_cartpole_bars_lie_below_every_measured_seed():
 
 
 def test_cartpole_preset_learns(ddqn, tmp_path, learning_seed):
-    summary = ddqn.main(ddqn.cli(["cartpole", "--seed", str(learning_seed), "--runs-dir", str(tmp_path)]))
+    summary = ddqn.main(*ddqn.cli(["cartpole", "--seed", str(learning_seed), "--runs-dir", str(tmp_path)]))
     assert summary["episodes"] == 500
     assert_cartpole_learned(summary, CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)

@@ -9,13 +9,17 @@ import numpy as np
 import pytest
 import torch
 
+from torch.utils.tensorboard import SummaryWriter
+
+from cleanrl_style.plumbing.checkpoints import read_checkpoint, read_file
+from cleanrl_style.plumbing.evaluation import evaluate
 from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
                      assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
                      assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run,
                      assert_bars_below_every_measured_seed, assert_resume_goes_on_as_the_uninterrupted_run,
                      assert_cartpole_learned, assert_cli_error, assert_gone, assert_marked_completed,
                      assert_pipeline_hands_over_serial_rollouts, assert_presets_are_valid, assert_seed_determines_run,
-                     assert_time_shares, descendants, hand_built_rollout, interrupt_run, read_events, scalar_tags,
+                     assert_time_shares, cli_args, descendants, hand_built_rollout, interrupt_run, read_events, scalar_tags,
                      shared_memory_entries, text_tags)
 
 TAGS = {
@@ -123,18 +127,6 @@ def test_clipped_loss_where_clipping_binds(ppo):
     torch.testing.assert_close(ratio.grad, torch.tensor([0.0, -0.25, 0.0, -0.5]))
 
 
-def test_explained_variance(ppo):
-    assert ppo.explained_variance(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0])) == 1.0
-    assert ppo.explained_variance(np.full(3, 2.0), np.array([1.0, 2.0, 3.0])) == 0.0
-
-
-def test_best_recent_mean_agrees_with_ddqn(ddqn, ppo, ppo_continuous):
-    returns = list(np.random.default_rng(0).normal(size=250))
-    for window in (1, 100, 300):
-        expected = ddqn.best_recent_mean(returns, window)
-        assert ppo.best_recent_mean(returns, window) == expected == ppo_continuous.best_recent_mean(returns, window)
-
-
 def test_numpy_policy_matches_the_torch_agent(ppo):
     torch.manual_seed(0)
     agent = ppo.Agent(3, 4, 8)
@@ -172,14 +164,21 @@ def test_numpy_policy_follows_the_optimizer_without_a_copy(ppo):
     np.testing.assert_allclose(after, agent.value(torch.from_numpy(obs)).detach().numpy(), rtol=1e-5)
 
 
-def test_running_mean_std_matches_numpy(ppo):
+def test_observations_are_normalised_by_their_running_statistics_and_clipped(ppo):
+    # gymnasium's RunningMeanStd, updated chunk by chunk as the collector does, holds the data's
+    # mean and variance; normalize_obs scales by them and clips at 10 standard deviations
     rng = np.random.default_rng(1)
     data = rng.normal(3.0, 2.0, size=(300, 2))
-    rms = ppo.RunningMeanStd((2,))
+    rms = ppo.RunningMeanStd(shape=(2,))
     for chunk in np.split(data, 30):
         rms.update(chunk)
     np.testing.assert_allclose(rms.mean, data.mean(0), rtol=1e-4)
     np.testing.assert_allclose(rms.var, data.var(0), rtol=1e-4)
+    obs = np.array([[3.0, 3.0], [5.0, 1.0], [1e3, -1e3]])
+    normalised = ppo.normalize_obs(obs, rms)
+    assert normalised.dtype == np.float32
+    np.testing.assert_allclose(normalised[:2], (obs[:2] - rms.mean) / np.sqrt(rms.var + 1e-8), rtol=1e-6)
+    np.testing.assert_array_equal(normalised[2], [10.0, -10.0])
 
 
 # --- the rollout on a hand-countable environment -------------------------------------------
@@ -221,7 +220,7 @@ REPORT_PRESETS = {
 
 @pytest.mark.parametrize("preset", sorted(REPORT_PRESETS))
 def test_report_presets_parse_to_the_reports_values(ppo, preset):
-    args = ppo.cli([preset])
+    args = cli_args(ppo, [preset])
     assert {name: getattr(args, name) for name in REPORT_PRESETS[preset]} == REPORT_PRESETS[preset]
 
 
@@ -234,7 +233,7 @@ def test_every_preset_is_known_and_valid(ppo):
 
 def test_no_preset_means_lunarlander_and_flags_override(ppo):
     assert ppo.cli([]) == ppo.cli(["lunarlander"])
-    args = ppo.cli(["lunarlander-epochs-5", "--gae-lambda", "0.9", "--target-kl", "0.02", "--norm-obs"])
+    args = cli_args(ppo, ["lunarlander-epochs-5", "--gae-lambda", "0.9", "--target-kl", "0.02", "--norm-obs"])
     assert (args.update_epochs, args.gae_lambda, args.target_kl, args.norm_obs) == (5, 0.9, 0.02, True)
 
 
@@ -271,7 +270,7 @@ def test_bad_input_is_one_line_and_exit_2(ppo, capsys, argv, message):
 
 
 def short_args(ppo, tmp_path, *flags):
-    return ppo.cli(["cartpole", "--runs-dir", str(tmp_path), "--total-timesteps", "1700", "--update-epochs", "3",
+    return cli_args(ppo, ["cartpole", "--runs-dir", str(tmp_path), "--total-timesteps", "1700", "--update-epochs", "3",
                     *flags])
 
 
@@ -315,7 +314,7 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
 def choice_args(ppo, runs_dir, *flags):
     """ChoiceEnv (returns that depend on every random draw) in 2 envs, with normalised observations
     and rewards, so that their statistics must be restored too."""
-    return ppo.cli(["cartpole", "--env-id", CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "60",
+    return cli_args(ppo, ["cartpole", "--env-id", CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "60",
                     "--max-episode-steps", "5", "--num-envs", "2", "--update-timesteps", "12", "--update-epochs", "2",
                     "--num-minibatches", "2", "--gae-lambda", "0.95", "--norm-obs", "--norm-reward", *flags])
 
@@ -347,14 +346,14 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, pipeline):
 
 def test_a_saved_model_evaluates_with_its_saved_statistics(ppo, tmp_path):
     trained = ppo.main(short_args(ppo, tmp_path, "--norm-obs", "--save-model", "--eval-episodes", "3"))
-    assert ppo.read_file(trained["model_path"])["obs_rms"]["count"] > 1000
-    evaluated = ppo.main(short_args(ppo, tmp_path / "eval", "--norm-obs", "--load-model", trained["model_path"],
-                                    "--eval-episodes", "3"))
+    assert read_file(trained["model_path"])["obs_rms"]["count"] > 1000
+    evaluated = ppo.evaluate_saved_model(short_args(ppo, tmp_path / "eval", "--norm-obs", "--load-model",
+                                                    trained["model_path"], "--eval-episodes", "3"))
     assert evaluated["returns"] == trained["eval_returns"] and evaluated["deterministic"]
     with open(os.path.join(evaluated["run_dir"], "eval.json")) as f:
         assert json.load(f)["returns"] == trained["eval_returns"]
-    sampled = ppo.main(short_args(ppo, tmp_path / "sampled", "--load-model", trained["model_path"],
-                                  "--eval-episodes", "3", "--eval-stochastic"))
+    sampled = ppo.evaluate_saved_model(short_args(ppo, tmp_path / "sampled", "--load-model", trained["model_path"],
+                                                  "--eval-episodes", "3", "--eval-stochastic"))
     assert not sampled["deterministic"] and sampled["returns"] != trained["eval_returns"]
 
 
@@ -370,7 +369,7 @@ def test_an_infinite_reward_stops_the_run_naming_the_step(ppo, tmp_path):
     summary = ppo.main(choice_args(ppo, tmp_path, "--env-id", INFINITE_REWARD_ENV_ID, "--total-timesteps", "2000",
                                    "--checkpoint-frequency", "100", "--save-model", "--no-norm-reward"))
     assert summary["failure"].startswith("diverged at step ") and "the last good checkpoint is " in summary["failure"]
-    state, _ = ppo.read_checkpoint(summary["run_dir"])
+    state, _ = read_checkpoint(summary["run_dir"], "ppo.py")
     # each of the 2 envs pays infinity from its 201st step, global step 400
     assert state["global_step"] <= 400 and all(torch.isfinite(v).all() for v in state["agent"].values())
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
@@ -398,10 +397,12 @@ def test_evaluation_is_greedy_unless_asked_to_sample(ppo, tmp_path):
         for parameter in agent.actor.parameters():
             parameter.zero_()
         agent.actor[-1].bias.copy_(torch.tensor([0.0, 0.01]))
-    writer = ppo.SummaryWriter(str(tmp_path / "eval"))
-    assert ppo.evaluate(agent, None, args, torch.device("cpu"), writer, str(tmp_path)) == [5.0] * 4
+    writer = SummaryWriter(str(tmp_path / "eval"))
+    greedy = evaluate(args, writer, str(tmp_path), *ppo.evaluation_policy(agent, None, args, torch.device("cpu")))
+    assert greedy == [5.0] * 4
     sampled = dataclasses.replace(args, eval_stochastic=True)
-    assert ppo.evaluate(agent, None, sampled, torch.device("cpu"), writer, str(tmp_path)) != [5.0] * 4
+    assert evaluate(sampled, writer, str(tmp_path), *ppo.evaluation_policy(agent, None, sampled, torch.device("cpu"))) \
+        != [5.0] * 4
     writer.close()
 
 
@@ -494,6 +495,6 @@ def test_cartpole_bars_lie_below_every_measured_seed():
 
 
 def test_cartpole_learns(ppo, tmp_path, learning_seed):
-    summary = ppo.main(ppo.cli(["cartpole", "--seed", str(learning_seed), "--total-timesteps", "100000",
+    summary = ppo.main(*ppo.cli(["cartpole", "--seed", str(learning_seed), "--total-timesteps", "100000",
                                 "--runs-dir", str(tmp_path)]))
     assert_cartpole_learned(summary, CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)

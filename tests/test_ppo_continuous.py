@@ -10,10 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from torch.utils.tensorboard import SummaryWriter
+
+from cleanrl_style.plumbing.evaluation import evaluate
 from helpers import (COMMON_BAD_INPUTS, CONTINUOUS_CHOICE_ENV_ID, assert_a_killed_run_resumes,
                      assert_resume_goes_on_as_the_uninterrupted_run, assert_cli_error, assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
                      assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
-                     hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
+                     cli_args, hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
 
 TAGS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/actor_learning_rate",
@@ -130,7 +133,7 @@ REPORT_PRESETS = {
 
 @pytest.mark.parametrize("preset", sorted(REPORT_PRESETS))
 def test_report_presets_parse_to_the_reports_values(ppo_continuous, preset):
-    args = ppo_continuous.cli([preset])
+    args = cli_args(ppo_continuous, [preset])
     assert {name: getattr(args, name) for name in REPORT_PRESETS[preset]} == REPORT_PRESETS[preset]
 
 
@@ -165,7 +168,7 @@ def test_bad_input_is_one_line_and_exit_2(ppo_continuous, capsys, argv, message)
 
 def pendulum_args(ppo_continuous, tmp_path, *flags):
     """Two updates of 400 steps on Pendulum, whose episodes are cut at 200 steps: fast and continuous."""
-    return ppo_continuous.cli(["--env-id", "Pendulum-v1", "--max-episode-steps", "200", "--update-timesteps", "400",
+    return cli_args(ppo_continuous, ["--env-id", "Pendulum-v1", "--max-episode-steps", "200", "--update-timesteps", "400",
                                "--update-epochs", "3", "--total-timesteps", "700", "--action-std-decay-freq", "400",
                                "--runs-dir", str(tmp_path), *flags])
 
@@ -184,7 +187,7 @@ def test_short_run_writes_every_tag(ppo_continuous, tmp_path, vector_mode):
 
 
 def test_envpool_bipedalwalker_run(ppo_continuous, tmp_path):
-    summary = ppo_continuous.main(ppo_continuous.cli(
+    summary = ppo_continuous.main(*ppo_continuous.cli(
         ["bipedalwalker-fast", "--vector-mode", "envpool", "--num-envs", "2", "--update-timesteps", "512",
          "--num-minibatches", "4", "--total-timesteps", "1024", "--runs-dir", str(tmp_path)]))
     assert summary["updates"] >= 2 and summary["global_step"] >= 1024  # a fall's autoreset step is no step
@@ -232,7 +235,7 @@ def choice_args(ppo_continuous, runs_dir, *flags):
     """ChoiceEnv with a continuous action (returns that depend on every random draw) in 2 envs,
     updates of 12 steps that end as the envs reset, normalised observations and rewards, and a
     std schedule that moves."""
-    return ppo_continuous.cli([
+    return cli_args(ppo_continuous, [
         "--env-id", CONTINUOUS_CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "60",
         "--max-episode-steps", "5", "--num-envs", "2", "--update-timesteps", "12", "--update-epochs", "2",
         "--num-minibatches", "2", "--gae-lambda", "0.95", "--norm-obs", "--norm-reward", "--action-std-decay-freq", "20",
@@ -259,11 +262,12 @@ def test_a_saved_model_evaluates_with_its_saved_statistics(ppo_continuous, tmp_p
     trained = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--norm-obs", std_flag, "--save-model",
                                                 "--eval-episodes", "2"))
     flags = ["--norm-obs", std_flag, "--load-model", trained["model_path"], "--eval-episodes", "2"]
-    evaluated = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path / "eval", *flags))
+    evaluated = ppo_continuous.evaluate_saved_model(pendulum_args(ppo_continuous, tmp_path / "eval", *flags))
     assert evaluated["returns"] == trained["eval_returns"] and evaluated["deterministic"]
     with open(os.path.join(evaluated["run_dir"], "eval.json")) as f:
         assert json.load(f)["returns"] == trained["eval_returns"]
-    sampled = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path / "sampled", *flags, "--eval-stochastic"))
+    sampled = ppo_continuous.evaluate_saved_model(pendulum_args(ppo_continuous, tmp_path / "sampled", *flags,
+                                                                "--eval-stochastic"))
     assert not sampled["deterministic"] and sampled["returns"] != trained["eval_returns"]
 
 
@@ -279,7 +283,7 @@ def test_the_env_gets_the_sampled_action_clipped_to_its_bounds(ppo_continuous, t
     args = choice_args(ppo_continuous, tmp_path, "--action-std-init", "100", "--action-std-min", "100")
     agent = ppo_continuous.Agent(2, 1, 8, False, 100.0)
     source = ppo_continuous.Serial(args, str(tmp_path), agent, np.random.SeedSequence(1), 2, 1)
-    rollout = source.next_rollout()
+    rollout, _ = source.next_rollout()
     source.close(False)
     assert np.abs(rollout.actions[rollout.real]).max() > 10
     assert rollout.raw_rewards[rollout.real].min() >= -0.5
@@ -293,11 +297,12 @@ def test_evaluation_takes_the_gaussians_mean_unless_asked_to_sample(ppo_continuo
         for parameter in agent.actor.parameters():
             parameter.zero_()
         agent.actor[0][-1].bias.fill_(float(np.arctanh(0.5)))
-    writer = ppo_continuous.SummaryWriter(str(tmp_path / "eval"))
-    assert ppo_continuous.evaluate(agent, None, args, torch.device("cpu"), writer, str(tmp_path), 0.6) == \
-        pytest.approx([5.0] * 3)
+    writer = SummaryWriter(str(tmp_path / "eval"))
+    mean_policy = ppo_continuous.evaluation_policy(agent, None, args, torch.device("cpu"), 0.6)
+    assert evaluate(args, writer, str(tmp_path), *mean_policy) == pytest.approx([5.0] * 3)
     sampled = dataclasses.replace(args, eval_stochastic=True)
-    assert max(ppo_continuous.evaluate(agent, None, sampled, torch.device("cpu"), writer, str(tmp_path), 0.6)) < 4.9
+    sampling_policy = ppo_continuous.evaluation_policy(agent, None, sampled, torch.device("cpu"), 0.6)
+    assert max(evaluate(sampled, writer, str(tmp_path), *sampling_policy)) < 4.9
     writer.close()
 
 

@@ -176,7 +176,7 @@ def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
     scripts = tmp_path / "scripts"
     scripts.mkdir()
     source = open(os.path.join(reproduce.SCRIPTS_DIR, "ddqn.py")).read()
-    broken = source.replace('def main(args: Args) -> dict:\n', 'def main(args: Args) -> dict:\n'
+    broken = source.replace('def main(args: Args, preset: str = "") -> dict:\n', 'def main(args: Args, preset: str = "") -> dict:\n'
                             '    if args.buffer_size == 500:\n        raise RuntimeError("replay memory on fire")\n', 1)
     assert broken != source
     (scripts / "ddqn.py").write_text(broken)

@@ -6,7 +6,8 @@ import time
 
 import pytest
 
-from helpers import tensorboard_server
+from cleanrl_style.plumbing.logs import HPARAM_METRICS
+from helpers import cli_args, tensorboard_server
 
 ALL_STATUSES = ["STATUS_UNKNOWN", "STATUS_SUCCESS", "STATUS_FAILURE", "STATUS_RUNNING"]
 RUNS = {
@@ -34,8 +35,8 @@ def session_groups(query, expected: int, timeout: float = 60) -> list[dict]:
 def test_tensorboard_serves_the_scalars_the_table_and_the_hparams(request, tmp_path, name):
     script = request.getfixturevalue(name)
     logdir = tmp_path / "runs"
-    summaries = [script.main(script.cli([*RUNS[name], "--runs-dir", str(logdir), "--seed", "1", "--eval-episodes", "2"])),
-                 script.main(script.cli([*RUNS[name], "--runs-dir", str(logdir), "--seed", "2"]))]
+    summaries = [script.main(*script.cli([*RUNS[name], "--runs-dir", str(logdir), "--seed", "1", "--eval-episodes", "2"])),
+                 script.main(*script.cli([*RUNS[name], "--runs-dir", str(logdir), "--seed", "2"]))]
     runs = {s["run_dir"].rsplit("/", 1)[1]: s for s in summaries}
     with tensorboard_server(logdir) as query:
         groups = session_groups(query, expected=2)
@@ -48,12 +49,12 @@ def test_tensorboard_serves_the_scalars_the_table_and_the_hparams(request, tmp_p
         experiment = query("/data/plugin/hparams/experiment", {"experimentName": ""})
         fields = {field for field in script.Args.__dataclass_fields__}
         assert {info["name"] for info in experiment["hparamInfos"]} == fields | {"preset"}
-        assert [info["name"]["tag"] for info in experiment["metricInfos"]] == list(script.HPARAM_METRICS)
+        assert [info["name"]["tag"] for info in experiment["metricInfos"]] == list(HPARAM_METRICS)
     assert sorted(group["name"] for group in groups) == sorted(runs)
     preset = RUNS[name][0]
     for group in groups:
         summary = runs[group["name"]]
-        assert group["hparams"]["preset"] == preset and group["hparams"]["env_id"] == script.cli(RUNS[name]).env_id
+        assert group["hparams"]["preset"] == preset and group["hparams"]["env_id"] == cli_args(script, RUNS[name]).env_id
         metrics = {value["name"]["tag"]: value["value"] for value in group["metricValues"]}
         assert metrics["hparams/final_return"] == pytest.approx(summary["mean_recent_return"], rel=1e-6)
         assert metrics["hparams/best_return"] == pytest.approx(summary["best_recent_return"], rel=1e-6)

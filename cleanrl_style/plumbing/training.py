@@ -1,0 +1,183 @@
+"""A training run's set-up and teardown around a script's loop: its run folder and TensorBoard
+writer (new, or a checkpoint's run resumed with its curves trimmed to the checkpoint), the seeds,
+torch's threads and device, its finished episodes and progress line, the checkpoints it writes,
+the stops that end its loop early (Ctrl-C, a failed collector, divergence), and its end: the
+last SPS, the saved model, the evaluation, the summary, the HParams metrics and completed.json."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import random
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from cleanrl_style.plumbing.checkpoints import (Diverged, check_finite, read_checkpoint, restore_random_streams,
+                                                resumed_args, save_model, write_checkpoint)
+from cleanrl_style.plumbing.episodes import Episodes
+from cleanrl_style.plumbing.evaluation import evaluate
+from cleanrl_style.plumbing.logs import PhaseTimer, Progress, log_hparam_metrics, open_writer
+from cleanrl_style.plumbing.processes import WorkerFailed
+from cleanrl_style.plumbing.runfolder import EVAL_FILE, mark_completed, model_path, new_run_dir, run_summary
+
+# what ends a training loop early, keeping what it logged: Ctrl-C, a failed collector, divergence
+STOPS = (KeyboardInterrupt, WorkerFailed, Diverged)
+
+
+def seed_everything(args) -> torch.device:
+    """Seed python, numpy and torch with args.seed, set torch's threads and determinism, and return
+    the device to train on (CUDA where asked and present)."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    if args.cuda and device.type == "cpu":
+        print("CUDA is not available; training on the CPU", file=sys.stderr)
+    return device
+
+
+class Training:
+    """One run of the script named `script` with `args`, started from `preset`. A run with an
+    episode budget (DDQN's total_episodes) counts episodes as well as steps: its progress shows
+    both and it logs charts/episodic_return_by_episode."""
+
+    def __init__(self, script: str, args, preset: str = ""):
+        self.script, self.args = script, args
+        self.restored, self.checkpoint_path = read_checkpoint(args.resume, script) if args.resume else (None, None)
+        if self.restored:
+            resumed_args(args, self.restored["args"])
+        self.dir = args.resume or new_run_dir(args)
+        self.writer = open_writer(self.dir, args, preset, self.restored)
+        self.device = seed_everything(args)
+        self.counts_episodes = hasattr(args, "total_episodes")
+        self.timer = PhaseTimer("env", "act", "update")
+        self.progress = Progress(args.total_timesteps, args.total_episodes if self.counts_episodes else None)
+        self.start_time = time.perf_counter() - (self.restored["seconds"] if self.restored else 0.0)
+        self.episodes = Episodes(args.num_envs, self.writer, self.start_time, by_episode=self.counts_episodes)
+        if self.restored:
+            self.episodes.restore(self.restored["episodes"])
+            where = f", episode {len(self.episodes.returns)}" if self.counts_episodes else ""
+            print(f"resuming {self.dir} at step {self.restored['global_step']}{where}", file=sys.stderr)
+        self.checkpoint_seconds: list[float] = []  # the seconds of each checkpoint
+        self.interrupted, self.failure, self.diverged = False, None, False
+        self.sps_logged_at = -1
+
+    def restore(self, generators: dict[str, np.random.Generator], **modules) -> None:
+        """From the checkpoint: each module's state (networks, optimizers: `q_network=q_network`
+        loads the checkpoint's "q_network"), python's, torch's and the named random streams."""
+        for key, module in modules.items():
+            module.load_state_dict(self.restored[key])
+        restore_random_streams(self.restored["random_streams"], generators)
+
+    @property
+    def stopped(self) -> bool:
+        """Whether a stop ended the loop before its budget (the run is then not marked finished)."""
+        return self.interrupted or self.failure is not None
+
+    def sps(self, global_step: int) -> int:
+        return int(global_step / max(time.perf_counter() - self.start_time, 1e-9))
+
+    def log_sps(self, global_step: int) -> int:
+        sps = self.sps(global_step)
+        self.writer.add_scalar("charts/SPS", sps, global_step)
+        self.sps_logged_at = global_step
+        return sps
+
+    def log_timings(self, global_step: int) -> int:
+        """charts/SPS and the phases' shares of wall time since the last call; return the SPS."""
+        sps = self.log_sps(global_step)
+        self.timer.log(self.writer, global_step)
+        return sps
+
+    def show_progress(self, global_step: int) -> None:
+        self.progress.update(global_step, self.episodes.recent_mean(empty=0.0), self.sps(global_step),
+                             len(self.episodes.returns))
+
+    def checkpoint_due(self, step_before: int, global_step: int, at_end: bool) -> bool:
+        """Whether the steps from `step_before` to `global_step` crossed a multiple of
+        --checkpoint-frequency, or the run is `at_end` (a checkpoint is written there too)."""
+        every = self.args.checkpoint_frequency
+        return bool(every) and (at_end or global_step // every > step_before // every)
+
+    def checkpoint(self, global_step: int, **state) -> None:
+        """Write a checkpoint at `global_step`: the script, its flags, the counters, the finished
+        episodes and `state` (tensors and plain values: what the loop needs to go on)."""
+        started = time.perf_counter()
+        self.checkpoint_path = write_checkpoint(self.dir, {
+            "script": self.script, "args": dataclasses.asdict(self.args), "global_step": global_step,
+            "seconds": started - self.start_time, "episodes": self.episodes.state(), **state})
+        self.checkpoint_seconds.append(time.perf_counter() - started)
+
+    def check_finite(self, losses: dict[str, float], network: nn.Module, global_step: int) -> None:
+        """Raise Diverged, naming the last good checkpoint, where a loss or a weight is not finite."""
+        check_finite(losses, network, global_step, self.checkpoint_path)
+
+    def stop(self, error: BaseException, global_step: int) -> None:
+        """A stop (one of STOPS) ended the loop at `global_step`: say so in one line."""
+        if isinstance(error, KeyboardInterrupt):
+            self.interrupted = True
+            where = f", episode {len(self.episodes.returns)}" if self.counts_episodes else ""
+            print(f"\ninterrupted at step {global_step}{where}; closing the run", file=sys.stderr)
+        else:
+            self.failure, self.diverged = str(error), isinstance(error, Diverged)
+            print(f"\n{self.failure}; stopping the run at step {global_step}", file=sys.stderr)
+
+    def end_training(self, global_step: int, **model_state) -> str | None:
+        """After the loop, whatever ended it: the wall seconds, the last SPS, the progress line
+        closed, and with --save-model the model (`model_state`) saved unless it diverged (its
+        last checkpoint is the model then); return the model's path."""
+        self.global_step = global_step
+        self.seconds = time.perf_counter() - self.start_time
+        self.final_sps = int(global_step / max(self.seconds, 1e-9))
+        if self.sps_logged_at != global_step:  # once per step
+            self.writer.add_scalar("charts/SPS", self.final_sps, global_step)
+        self.progress.update(global_step, self.episodes.recent_mean(empty=0.0), self.final_sps,
+                             len(self.episodes.returns))
+        self.progress.close()
+        self.model_path = model_path(self.dir, self.args.exp_name) if self.args.save_model else None
+        if self.model_path and not self.diverged:
+            save_model(self.model_path, self.script, self.args.env_id, **model_state)
+        self.writer.flush()
+        return self.model_path
+
+    def evaluate(self, act, kind: str) -> list[float] | None:
+        """--eval-episodes episodes of the final policy `act` (see evaluation.evaluate), unless a stop ended the run."""
+        if not self.args.eval_episodes or self.stopped:
+            return None
+        return evaluate(self.args, self.writer, self.dir, act, kind)
+
+    def finish(self, eval_returns: list[float] | None, objects: dict, **fields) -> dict:
+        """The run's summary (runfolder.run_summary, with `fields`), logged as the HParams metrics and,
+        for a run that was not stopped, written to completed.json; returned with `objects` (the
+        trained networks, for tests and benchmarks)."""
+        summary = run_summary(self.dir, self.episodes, self.global_step, self.final_sps, self.seconds, **fields,
+                              interrupted=self.interrupted, failure=self.failure, model_path=self.model_path,
+                              eval_returns=eval_returns, checkpoint=self.checkpoint_path,
+                              checkpoint_seconds=self.checkpoint_seconds,
+                              resumed_at_step=self.restored["global_step"] if self.restored else None)
+        log_hparam_metrics(self.writer, summary)
+        self.writer.close()
+        if not self.stopped:
+            mark_completed(self.dir, summary)
+        return {**summary, "objects": objects}
+
+
+def report(summary: dict) -> int:
+    """Print what a run (or an evaluation of a saved model) left, and how to look at it; return the
+    exit status: 0 finished, 1 failed, 130 interrupted."""
+    if "returns" in summary:
+        print(f"returns written to {os.path.join(summary['run_dir'], EVAL_FILE)}")
+        return 0
+    print(f"run folder: {summary['run_dir']}")
+    print(f"episodes {summary['episodes']}, steps {summary['global_step']}, SPS {summary['sps']}")
+    print(f"mean return of the last 100 episodes {summary['mean_recent_return']:.1f}; best 100-episode mean "
+          f"{summary['best_recent_return']:.1f}, reached at episode {summary['best_recent_return_episode']} "
+          f"(step {summary['best_recent_return_step']})")
+    print(f"view it with: tensorboard --logdir {os.path.dirname(summary['run_dir'])}")
+    return 130 if summary["interrupted"] else 1 if summary["failure"] else 0

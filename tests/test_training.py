@@ -1,0 +1,135 @@
+"""Tests of cleanrl_style/plumbing/training.py on a loop of its own: a run's folder and seeds, its
+checkpoints and their cadence, the stops that end its loop, its end (the saved model, the
+summary, completed.json) and what the process prints and exits with."""
+
+import json
+import os
+import random
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+from cleanrl_style.plumbing import training
+from cleanrl_style.plumbing.checkpoints import Diverged, read_checkpoint, read_file
+from cleanrl_style.plumbing.cli import RunFlags
+from cleanrl_style.plumbing.processes import WorkerFailed
+from helpers import read_events
+
+
+@dataclass
+class Args(RunFlags):
+    env_id: str = "CartPole-v1"
+    num_envs: int = 2
+    total_timesteps: int = 100
+    max_episode_steps: int = 20
+
+
+@dataclass
+class EpisodeArgs(Args):
+    total_episodes: int = 10
+
+
+def start(tmp_path, **fields) -> training.Training:
+    fields = {"runs_dir": str(tmp_path), "exp_name": "toy", **fields}
+    return training.Training("toy.py", (EpisodeArgs if "total_episodes" in fields else Args)(**fields), preset="small")
+
+
+def test_a_run_makes_its_folder_and_seeds_everything(tmp_path):
+    run = start(tmp_path, seed=4)
+    draws = (random.random(), np.random.random(), torch.rand(1).item())
+    again = start(tmp_path / "again", seed=4)
+    assert (random.random(), np.random.random(), torch.rand(1).item()) == draws
+    assert os.path.basename(run.dir).startswith("CartPole-v1__toy__4__") and run.device.type == "cpu"
+    assert torch.get_num_threads() == 1 and not run.counts_episodes
+    run.writer.close()
+    again.writer.close()
+    assert "hyperparameters/text_summary" in read_events(run.dir).Tags()["tensors"]
+
+
+def test_checkpoints_fall_due_every_so_many_steps_and_at_the_end(tmp_path):
+    run = start(tmp_path, checkpoint_frequency=10)
+    assert [run.checkpoint_due(a, b, at_end=False) for a, b in [(0, 9), (9, 10), (10, 19), (15, 35)]] == \
+        [False, True, False, True]
+    assert run.checkpoint_due(3, 4, at_end=True)
+    assert not start(tmp_path / "none", checkpoint_frequency=0).checkpoint_due(0, 100, at_end=True)
+
+
+def test_a_checkpoint_holds_the_run_and_a_resume_restores_it(tmp_path):
+    run = start(tmp_path, checkpoint_frequency=10)
+    network, generator = nn.Linear(2, 1), np.random.default_rng(3)
+    run.episodes.record(5.0, 3, 8, 0.0)
+    run.checkpoint(12, network=network.state_dict(), updates=2, random_streams={"python": random.getstate(),
+                   "torch": torch.get_rng_state(), "minibatch": generator.bit_generator.state})
+    state, _ = read_checkpoint(run.dir, "toy.py")
+    assert (state["global_step"], state["updates"], state["args"]["checkpoint_frequency"]) == (12, 2, 10)
+    assert state["episodes"]["returns"] == [5.0] and run.checkpoint_path == os.path.join(run.dir, "checkpoint.pt")
+    expected = generator.random()
+    resumed = training.Training("toy.py", Args(runs_dir=str(tmp_path), exp_name="toy", checkpoint_frequency=10,
+                                               total_timesteps=200, resume=run.dir))
+    assert resumed.dir == run.dir and resumed.restored["global_step"] == 12 and resumed.episodes.returns == [5.0]
+    other, again = nn.Linear(2, 1), np.random.default_rng(99)
+    resumed.restore({"minibatch": again}, network=other)
+    torch.testing.assert_close(other.weight, network.weight)
+    assert again.random() == expected
+
+
+@pytest.mark.parametrize("error, interrupted, failure, diverged, line", [
+    (KeyboardInterrupt(), True, None, False, "interrupted at step 30; closing the run"),
+    (WorkerFailed("the collector process died (exit code -9)"), False, "the collector process died (exit code -9)", False,
+     "the collector process died (exit code -9); stopping the run at step 30"),
+    (Diverged("diverged at step 30 (loss nan)"), False, "diverged at step 30 (loss nan)", True,
+     "diverged at step 30 (loss nan); stopping the run at step 30"),
+], ids=["ctrl-c", "collector", "divergence"])
+def test_each_stop_ends_the_loop_in_one_line(tmp_path, capsys, error, interrupted, failure, diverged, line):
+    run = start(tmp_path)
+    assert isinstance(error, training.STOPS)
+    run.stop(error, 30)
+    assert (run.interrupted, run.failure, run.diverged, run.stopped) == (interrupted, failure, diverged, True)
+    assert capsys.readouterr().err.strip() == line
+    run.writer.close()
+
+
+def test_a_run_counting_episodes_names_the_episode_where_it_stops(tmp_path, capsys):
+    run = start(tmp_path, total_episodes=10)
+    run.episodes.record(1.0, 1, 1, 0.0)
+    run.stop(KeyboardInterrupt(), 7)
+    assert run.counts_episodes and capsys.readouterr().err.strip() == "interrupted at step 7, episode 1; closing the run"
+    run.writer.close()
+
+
+def test_a_finished_run_saves_its_model_and_marks_its_folder(tmp_path):
+    run = start(tmp_path, save_model=True)
+    run.episodes.record(3.0, 2, 40, 0.0)
+    path = run.end_training(100, hidden_size=8, agent={"w": torch.ones(2)})
+    summary = run.finish(None, {"agent": "the network"}, updates=5)
+    assert path == os.path.join(run.dir, "toy.cleanrl_model") and read_file(path)["hidden_size"] == 8
+    assert summary["objects"] == {"agent": "the network"} and summary["updates"] == 5
+    with open(os.path.join(run.dir, "completed.json")) as f:
+        assert json.load(f) == {key: value for key, value in summary.items() if key != "objects"}
+    assert {"charts/SPS", "hparams/final_return", "hparams/sps"} <= set(read_events(run.dir).Tags()["scalars"])
+
+
+def test_a_diverged_run_saves_no_model_and_is_not_marked_finished(tmp_path):
+    run = start(tmp_path, save_model=True, eval_episodes=3)
+    run.stop(Diverged("diverged at step 5"), 5)
+    path = run.end_training(5, agent={})
+    assert run.evaluate(lambda obs, rng: 0, "greedy") is None  # a stopped run is not evaluated
+    summary = run.finish(None, {})
+    assert not os.path.exists(path) and not os.path.exists(os.path.join(run.dir, "completed.json"))
+    assert summary["failure"] == "diverged at step 5" and summary["model_path"] == path
+
+
+@pytest.mark.parametrize("summary, status", [({"interrupted": False, "failure": None}, 0),
+                                             ({"interrupted": True, "failure": None}, 130),
+                                             ({"interrupted": False, "failure": "it broke"}, 1)])
+def test_the_process_prints_its_run_and_exits_with_its_status(capsys, summary, status):
+    summary = {"run_dir": "runs/R", "episodes": 3, "global_step": 40, "sps": 9, "mean_recent_return": 1.0,
+               "best_recent_return": 2.0, "best_recent_return_episode": 2, "best_recent_return_step": 30, **summary}
+    assert training.report(summary) == status
+    out = capsys.readouterr().out
+    assert out.startswith("run folder: runs/R\n") and "view it with: tensorboard --logdir runs" in out
+    assert training.report({"run_dir": "runs/E", "returns": [1.0]}) == 0
+    assert capsys.readouterr().out == f"returns written to {os.path.join('runs/E', 'eval.json')}\n"
