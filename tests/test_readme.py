@@ -1,18 +1,20 @@
-"""The README quotes committed results. In every section but the two that document the scripts
-(whose figures are settings, not measurements), every table row draws on a file under
-benchmarks/results/ that the row, or the last paragraph before its table, links; every paragraph
+"""The README and the pages of docs/ quote committed results. In every section but the README's
+two that document the scripts (whose figures are settings, not measurements), every table row
+draws on a file under benchmarks/results/ that the row, or the last paragraph before its table,
+links (from docs/, as ../benchmarks/results/...); every paragraph
 or bullet of prose draws on the files it links and those of the table just above it. Each decimal
 figure, and each whole number of seconds, minutes, SPS, milliseconds, microseconds, percent or
 times, must stand in one of those files, sign included: regenerating a table without updating the
 README fails here, and so does a figure with no committed source. Targets (after <, >, <=, >=)
 and tolerances (within N) are no measurements and are left out."""
 
+import glob
 import os
 import re
 
 from helpers import ROOT
 
-LINK = r"\]\((benchmarks/results/[^)#]+)(?:#[^)]*)?\)"  # a results file, an anchor in it allowed
+LINK = r"\]\((?:\.\./)?(benchmarks/results/[^)#]+)(?:#[^)]*)?\)"  # a results file, an anchor in it allowed
 DECIMAL = r"(?<![\w.])(?<![A-Za-z]-)-?\d+\.\d+(?![\w.])"  # not the 0.05 of a name like end-e-0.05
 UNIT = r" ?(?:s\b|SPS|ms|us\b|%|x\b| minutes?\b)"
 WITH_UNIT = rf"(?<![\w.,-])(?:\d{{1,3}}(?:,\d{{3}})+|\d+)(?={UNIT})"
@@ -21,11 +23,18 @@ BOUND = r"(?:[<>]=?|within) ?-?[\d,.]+"  # a target or a tolerance, not a measur
 
 
 def measured_sections() -> dict[str, str]:
-    """The README's '## ' sections by title, less the scripts' own (DDQN: ..., PPO: ...)."""
+    """The README's '## ' sections by title, less the scripts' own (DDQN: ..., PPO: ...), and every
+    section of each page of docs/, its text before the first '## ' included."""
     with open(os.path.join(ROOT, "README.md")) as f:
-        text = f.read()
-    sections = re.split(r"\n## ", text)[1:]
-    return {part.split("\n", 1)[0]: part for part in sections if not part.startswith(("DDQN:", "PPO:"))}
+        parts = re.split(r"\n## ", f.read())[1:]
+    sections = {part.split("\n", 1)[0]: part for part in parts if not part.startswith(("DDQN:", "PPO:"))}
+    for path in sorted(glob.glob(os.path.join(ROOT, "docs", "*.md"))):
+        with open(path) as f:
+            intro, *parts = re.split(r"\n## ", f.read())
+        page = os.path.basename(path)
+        sections[f"{page}: its introduction"] = intro
+        sections.update({f"{page}: {part.split(chr(10), 1)[0]}": part for part in parts})
+    return sections
 
 
 def quoted_parts(text: str) -> list[tuple[str, str, list[str]]]:
@@ -97,7 +106,8 @@ def read_all(paths) -> str:
 
 def test_every_measured_figure_is_in_a_file_it_links():
     sections = measured_sections()
-    assert {"Learning results", "Performance", "Reproducing the study"} <= set(sections)
+    assert {"Learning results", "Performance", "performance.md: Both cores: `--pipeline`", "reproducing.md: its introduction",
+            "runs.md: Interrupted runs: checkpoints and `--resume`"} <= set(sections)
     parts = [part for text in sections.values() for part in quoted_parts(text)]
     assert sum(kind == "row" for kind, _, _ in parts) >= 30 and sum(kind == "prose" for kind, _, _ in parts) >= 30
     missing = []
