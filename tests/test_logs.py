@@ -4,7 +4,6 @@ progress line."""
 
 import glob
 import os
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,7 +56,6 @@ def test_a_resumed_run_keeps_its_events_up_to_the_checkpoint_once(tmp_path):
     write_old_run(tmp_path)
     (old,) = glob.glob(str(tmp_path / "events.out.tfevents.*"))
     (tmp_path / "completed.json").write_text("{}")
-    time.sleep(1.1)  # a new event file of its own name
     writer = logs.open_writer(str(tmp_path), FewArgs(), "", restored={"global_step": 20, "episodes": {"returns": [1, 2]}})
     writer.add_scalar("charts/SPS", 25, 25)
     writer.close()
@@ -116,10 +114,11 @@ def test_phase_shares_are_of_the_time_between_two_logs(tmp_path, monkeypatch):
 
 
 def test_off_a_terminal_the_progress_is_a_line_every_few_seconds(capsys):
-    progress = logs.Progress(total_timesteps=100, total_episodes=10, every_seconds=0.0)
+    progress = logs.Progress(total_timesteps=100, total_episodes=10, every_seconds=3600.0, first_after=0.0)
     progress.update(50, 12.34, 500, episodes_done=4)
-    logs.Progress(total_timesteps=100, every_seconds=0.0).update(60, 1.0, 5)
-    quiet = logs.Progress(total_timesteps=100, every_seconds=3600.0)
+    progress.update(55, 12.34, 500, episodes_done=5)  # the next line is an hour away
+    logs.Progress(total_timesteps=100, first_after=0.0).update(60, 1.0, 5)
+    quiet = logs.Progress(total_timesteps=100, first_after=3600.0)
     quiet.update(70, 1.0, 5)
     assert capsys.readouterr().out.splitlines() == ["episode 4 step 50 mean return 12.3 SPS 500",
                                                     "step 60 mean return 1.0 SPS 5"]

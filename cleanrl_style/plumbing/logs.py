@@ -144,11 +144,12 @@ class PhaseTimer:
 
 
 class Progress:
-    """A tqdm bar on a terminal; elsewhere (logs, CI) a plain line every few seconds. A run that
-    ends at an episode or a step budget, whichever comes first (`total_episodes`), shows the
-    larger of the two fractions done."""
+    """A tqdm bar on a terminal; elsewhere (logs, CI) a plain line every few seconds, the first one
+    soon, to say that training runs. A run that ends at an episode or a step budget, whichever comes
+    first (`total_episodes`), shows the larger of the two fractions done."""
 
-    def __init__(self, total_timesteps: int, total_episodes: int | None = None, every_seconds: float = 5.0):
+    def __init__(self, total_timesteps: int, total_episodes: int | None = None, every_seconds: float = 5.0,
+                 first_after: float = 1.0):
         self.total_timesteps, self.total_episodes = total_timesteps, total_episodes
         self.bar = None
         if sys.stderr.isatty():
@@ -160,7 +161,7 @@ class Progress:
                 self.bar = tqdm(total=100, bar_format="{l_bar}{bar}| {elapsed}<{remaining}{postfix}",
                                 dynamic_ncols=True)
         self.every_seconds = every_seconds
-        self.next_print = time.perf_counter() + every_seconds
+        self.next_print = time.perf_counter() + first_after
 
     def update(self, global_step: int, recent_return: float, sps: int, episodes_done: int = 0) -> None:
         counting_episodes = self.total_episodes is not None
