@@ -4,13 +4,17 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: train test install clean
+.PHONY: train test test-fast install clean
 
 train: $(STAMP)
 	$(BIN)/python cleanrl_style/ddqn.py cartpole
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# the tests of under a second each, for the edit-test loop; `make test` runs them all
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
 
 install: $(STAMP)
 

@@ -34,6 +34,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable, Literal
@@ -168,6 +169,18 @@ def completed_runs(job_dir: str) -> list[str]:
 
 _children: set[subprocess.Popen] = set()  # the runs in progress, to interrupt them on Ctrl-C
 PR_SET_PDEATHSIG = 1
+# after SIGTERM, how long the sweep waits for its runs to write their checkpoints before it kills
+# them: a scheduler's grace period is 30 s (Slurm, Kubernetes) or more, a checkpoint takes well under 1 s
+TERM_WAIT_SECONDS = 120.0
+
+
+class Terminated(Exception):
+    """SIGTERM to the sweep: its runs are stopped at a checkpoint, to be resumed by the next sweep."""
+
+
+def terminate_on_sigterm(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the wait short
+    raise Terminated()
 
 
 def die_with_the_sweep() -> Callable[[], None]:
@@ -243,10 +256,20 @@ class LocalBackend:
     def result(self, future) -> tuple[int, float]:
         return future.result()
 
-    def close(self, cancel: bool = False) -> None:
-        if cancel:  # the scripts close their runs on SIGINT, keeping what they logged
-            for process in list(_children):
-                process.send_signal(signal.SIGINT)
+    def close(self, cancel: bool = False, signum: int = signal.SIGINT) -> None:
+        """With `cancel`, send `signum` to the runs: on SIGINT the scripts close their runs keeping
+        what they logged; on SIGTERM they write a checkpoint first. A run still there after
+        TERM_WAIT_SECONDS is killed."""
+        if cancel:
+            running = list(_children)
+            for process in running:
+                process.send_signal(signum)
+            deadline = time.monotonic() + TERM_WAIT_SECONDS
+            for process in running:
+                try:
+                    process.wait(timeout=max(deadline - time.monotonic(), 0.0))
+                except subprocess.TimeoutExpired:
+                    process.kill()
         self.pool.shutdown(wait=True, cancel_futures=cancel)
 
 
@@ -307,7 +330,9 @@ class RayBackend:
                 f.write(data)
         return returncode, seconds
 
-    def close(self, cancel: bool = False) -> None:
+    def close(self, cancel: bool = False, signum: int = signal.SIGINT) -> None:
+        """Ray's tasks end with the instance: a run cancelled here keeps what its last finished
+        task returned, so it starts again from there (a run returns its files when it ends)."""
         self.ray.shutdown()
 
 
@@ -431,7 +456,8 @@ def known_durations(jobs: list[Job]) -> dict[str, list[float]]:
 def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], object] | None = None) -> dict:
     """Run the jobs not yet finished and not held by another live sweep; return {'ran': [...],
     'skipped': [...] (finished before), 'elsewhere': [...] (another sweep runs them), 'failed':
-    [(job, code, tail)], 'interrupted': bool}: every job in exactly one of the lists."""
+    [(job, code, tail)], 'interrupted': bool (Ctrl-C or SIGTERM), 'terminated': bool (SIGTERM)}:
+    every job in exactly one of the lists."""
     locks, elsewhere = {}, []
     for job in jobs:
         if completed_runs(job.job_dir):
@@ -445,7 +471,8 @@ def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], obje
             locks[job] = fd
     todo = [job for job in jobs if job in locks]
     skipped = [job for job in jobs if job not in locks and job not in elsewhere]
-    outcome = {"ran": [], "skipped": skipped, "elsewhere": elsewhere, "failed": [], "interrupted": False}
+    outcome = {"ran": [], "skipped": skipped, "elsewhere": elsewhere, "failed": [], "interrupted": False,
+               "terminated": False}
     if elsewhere:
         print(f"{len(elsewhere)} runs are running elsewhere (another sweep holds them): "
               f"{', '.join(job.name for job in elsewhere)}")
@@ -471,6 +498,8 @@ def run_jobs(config: Config, jobs: list[Job], todo: list[Job], outcome: dict, lo
     display = Display(len(jobs) - len(outcome["elsewhere"]), len(outcome["skipped"]), backend.slots,
                       known_durations(jobs))
     queued, running, futures = list(todo), {}, {}
+    on_main_thread = threading.current_thread() is threading.main_thread()
+    before = signal.signal(signal.SIGTERM, terminate_on_sigterm) if on_main_thread else None
     try:
         while queued or running:
             while queued and len(running) < backend.slots:
@@ -495,6 +524,15 @@ def run_jobs(config: Config, jobs: list[Job], todo: list[Job], outcome: dict, lo
         print(f"\ninterrupted: {len(running)} running and {len(queued)} queued runs will run when the sweep runs again",
               file=sys.stderr)
         backend.close(cancel=True)
+    except Terminated:
+        outcome["interrupted"] = outcome["terminated"] = True
+        print(f"\nterminated (SIGTERM): {len(running)} running runs write their checkpoints (up to "
+              f"{TERM_WAIT_SECONDS:.0f} s); they and {len(queued)} queued runs go on when the sweep runs again",
+              file=sys.stderr)
+        backend.close(cancel=True, signum=signal.SIGTERM)
+    finally:
+        if on_main_thread:
+            signal.signal(signal.SIGTERM, before)
     # runs end in whatever order the workers finish them; list them in the sweep's order
     order = {job: index for index, job in enumerate(jobs)}
     outcome["ran"].sort(key=order.__getitem__)
@@ -512,7 +550,7 @@ def print_outcome(outcome: dict, config: Config) -> int:
           f"{len(outcome['elsewhere'])} running elsewhere, {len(outcome['failed'])} failed; "
           f"runs in {os.path.join(config.runs_root, config.sweep)}")
     if outcome["interrupted"]:
-        return 130
+        return 143 if outcome["terminated"] else 130
     return 1 if outcome["failed"] else 0
 
 

@@ -338,9 +338,8 @@ class Shared:
 
     def __init__(self, args: Args, q_network: QNetwork, rb: ReplayBuffer, restored: dict | None):
         restored = restored or {"global_step": 0, "gradient_steps": 0, "episodes": {"returns": []}}
-        self.counters = SharedCounters(global_step=restored["global_step"], buffer_pos=rb.pos, buffer_size=rb.size,
-                                       learning_from=restored.get("learning_from", -1),
-                                       gradient_steps=restored["gradient_steps"])
+        self.counters = SharedCounters(global_step=restored["global_step"], learning_from=restored.get("learning_from", -1),
+                                       buffer_pos=rb.pos, buffer_size=rb.size, gradient_steps=restored["gradient_steps"])
         self.weights = SharedWeights(q_network, restored["gradient_steps"])
         self.episodes = SharedEpisodes(args.num_envs, finished=len(restored["episodes"]["returns"]))
         self.phase_seconds = shared_zeros(2, np.float64)  # the collector's, in the env and in acting
@@ -365,12 +364,12 @@ def run_collector(connection, control, args: Args, run_dir: str, q_network: QNet
         while episodes.finished < args.total_episodes and global_step < args.total_timesteps:
             control.wait_while(lambda: episodes.full() or allowed_gradient_steps(
                 global_step, counters["learning_from"], args.train_frequency) - counters["gradient_steps"] > slack)
+            if interrupted := bool(control.stop[0]):
+                break
             if control.pause[0]:  # a checkpoint: what only this process knows, then wait
                 shared.write_acting(acting)
                 control.hold()
                 continue
-            if interrupted := bool(control.stop[0]):
-                break
             shared.weights.take(q_network)
             rewards, real, dones = acting.step(epsilon, timer)
             step_before, global_step = global_step, global_step + int(real.sum())
@@ -477,7 +476,7 @@ def replay_step(run: Training, args: Args, q_network: QNetwork, target_network: 
 
 
 def main(args: Args, preset: str = "") -> dict:
-    """Train; return the run's summary (plumbing.runfolder.run_summary), the network and memory under "objects"."""
+    """Train; return the run's summary (plumbing.runfolder.run_summary), the networks and memory under "objects"."""
     obs_dim, n_actions = check(args)
     run = Training(SCRIPT.name, args, preset)
     device, restored, episodes, timer, writer = run.device, run.restored, run.episodes, run.timer, run.writer
@@ -488,12 +487,12 @@ def main(args: Args, preset: str = "") -> dict:
     target_network.load_state_dict(q_network.state_dict())
     # one fused kernel for all parameters, the fastest here (benchmarks/results/update_cost.md)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
+    run.model = lambda: dict(hidden_size=args.hidden_size, q_network=q_network.state_dict())
     rb = ReplayBuffer(args.buffer_size, obs_dim, args.seed, alloc=shared_zeros if args.pipeline else np.zeros)
-    global_step = gradient_steps = 0
+    global_step, gradient_steps = (restored["global_step"], restored["gradient_steps"]) if restored else (0, 0)
     if restored:
         run.restore({}, q_network=q_network, target_network=target_network, optimizer=optimizer)
         rb.restore(restored["replay_buffer"])
-        global_step, gradient_steps = restored["global_step"], restored["gradient_steps"]
     if args.pipeline:
         shared = Shared(args, q_network, rb, restored)
         acting_network = copy.deepcopy(q_network).cpu()  # the collector never touches the learner's device
@@ -542,9 +541,10 @@ def main(args: Args, preset: str = "") -> dict:
             rb.pos, rb.size = shared.counters["buffer_pos"], shared.counters["buffer_size"]
         else:
             close_envs(acting.envs, args.vector_mode, run.interrupted)
-        run.end_training(global_step, hidden_size=args.hidden_size, q_network=q_network.state_dict())
+        run.end_training(global_step)
     eval_returns = run.evaluate(*evaluation_policy(q_network, args, device))
-    return run.finish(eval_returns, {"q_network": q_network, "replay_buffer": rb}, gradient_steps=gradient_steps)
+    return run.finish(eval_returns, dict(q_network=q_network, target_network=target_network, replay_buffer=rb),
+                      gradient_steps=gradient_steps)
 
 
 def evaluation_policy(q_network: QNetwork, args: Args, device: torch.device):
@@ -574,8 +574,8 @@ def evaluate_saved_model(args: Args) -> dict:
 def check(args: Args) -> tuple[int, int]:
     """Raise ValueError, naming the flag, for flags that cannot train; return the env's obs and action sizes."""
     observation_space, action_space = check_script_args(args, SCRIPT)
-    require_at_least_one(args, "total_episodes", "total_timesteps", "max_episode_steps", "hidden_size", "buffer_size",
-                         "batch_size", "target_network_frequency", "train_frequency")
+    require_at_least_one(args, "max_episode_steps", "hidden_size", "buffer_size", "batch_size",
+                         "target_network_frequency", "train_frequency")
     require_at_most(args, "buffer_size", "batch_size", "num_envs")
     require_positive(args, "learning_rate")
     require_unit_interval(args, "gamma", "start_e", "end_e")

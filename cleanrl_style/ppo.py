@@ -436,7 +436,7 @@ class Collector:
         seconds, self.timer.seconds = self.timer.seconds, dict.fromkeys(self.timer.seconds, 0.0)
         ret = self.reward_scaler and self.reward_scaler.return_rms
         state = {**statistics_values(self.obs_rms, prefix="obs_"), "acting_rng": self.policy.rng.bit_generator.state,
-                 "return_stats": None if ret is None else [float(ret.mean), float(ret.var), ret.count]}
+                 "return_stats": None if ret is None else [float(ret.mean), float(ret.var), float(ret.count)]}
         return {"policy_version": policy_version, "env_seconds": seconds["env"], "act_seconds": seconds["act"],
                 "state": state}
 
@@ -550,6 +550,7 @@ def main(args: Args, preset: str = "") -> dict:
     acting_seed, minibatch_seed = np.random.SeedSequence(args.seed).spawn(2)
     minibatch_rng = np.random.default_rng(minibatch_seed)
     obs_rms = RunningMeanStd(shape=(obs_dim,)) if args.norm_obs else None  # as the last rollout acted with
+    run.model = lambda: dict(hidden_size=args.hidden_size, agent=agent.state_dict(), obs_rms=saved_statistics(obs_rms))
     global_step = updates = 0
     num_updates = -(-args.total_timesteps // args.update_timesteps)
     if restored:
@@ -607,8 +608,7 @@ def main(args: Args, preset: str = "") -> dict:
     finally:
         # --- teardown: whatever stopped the loop, the log and the model are kept
         source.close(run.stopped)
-        run.end_training(global_step, hidden_size=args.hidden_size, agent=agent.state_dict(),
-                         obs_rms=saved_statistics(obs_rms))
+        run.end_training(global_step)
     eval_returns = run.evaluate(*evaluation_policy(agent, obs_rms, args, device))
     return run.finish(eval_returns, {"agent": agent}, updates=updates)
 
@@ -644,7 +644,7 @@ def evaluate_saved_model(args: Args) -> dict:
 def check(args: Args) -> tuple[int, int]:
     """Raise ValueError, naming the flag, for flags that cannot train; return the env's obs and action sizes."""
     observation_space, action_space = check_script_args(args, SCRIPT)
-    require_at_least_one(args, "total_timesteps", "max_episode_steps", "update_timesteps", "update_epochs",
+    require_at_least_one(args, "max_episode_steps", "update_timesteps", "update_epochs",
                          "num_minibatches", "hidden_size")
     require_dividing(args, "update_timesteps", "num_envs", "num_minibatches")
     require_positive(args, "actor_learning_rate", "critic_learning_rate", "clip_coef", "max_grad_norm", "target_kl")

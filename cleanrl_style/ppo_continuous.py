@@ -473,7 +473,7 @@ class Collector:
         seconds, self.timer.seconds = self.timer.seconds, dict.fromkeys(self.timer.seconds, 0.0)
         ret = self.reward_scaler and self.reward_scaler.return_rms
         state = {**statistics_values(self.obs_rms, prefix="obs_"), "acting_rng": self.policy.rng.bit_generator.state,
-                 "return_stats": None if ret is None else [float(ret.mean), float(ret.var), ret.count]}
+                 "return_stats": None if ret is None else [float(ret.mean), float(ret.var), float(ret.count)]}
         return {"policy_version": policy_version, "env_seconds": seconds["env"], "act_seconds": seconds["act"],
                 "action_std": action_std, "state": state}  # the std of the rollout's last step, which the update uses
 
@@ -594,6 +594,8 @@ def main(args: Args, preset: str = "") -> dict:
     num_updates = -(-args.total_timesteps // args.update_timesteps)
     action_std = action_std_at(0, args.action_std_init, args.action_std_decay_rate, args.action_std_min,
                                args.action_std_decay_freq)
+    run.model = lambda: dict(hidden_size=args.hidden_size, agent=agent.state_dict(), obs_rms=saved_statistics(obs_rms),
+                             learn_std=args.learn_std, action_std=action_std)
     if restored:
         run.restore({"minibatch": minibatch_rng}, agent=agent, optimizer=optimizer)
         global_step, updates = restored["global_step"], restored["updates"]
@@ -651,8 +653,7 @@ def main(args: Args, preset: str = "") -> dict:
     finally:
         # --- teardown: whatever stopped the loop, the log and the model are kept
         source.close(run.stopped)
-        run.end_training(global_step, hidden_size=args.hidden_size, agent=agent.state_dict(),
-                         obs_rms=saved_statistics(obs_rms), learn_std=args.learn_std, action_std=action_std)
+        run.end_training(global_step)
     eval_returns = run.evaluate(*evaluation_policy(agent, obs_rms, args, device, action_std))
     return run.finish(eval_returns, {"agent": agent}, updates=updates)
 
@@ -690,7 +691,7 @@ def evaluate_saved_model(args: Args) -> dict:
 def check(args: Args) -> tuple[int, int]:
     """Raise ValueError, naming the flag, for flags that cannot train; return the env's obs and action sizes."""
     observation_space, action_space = check_script_args(args, SCRIPT)
-    require_at_least_one(args, "total_timesteps", "max_episode_steps", "update_timesteps", "update_epochs",
+    require_at_least_one(args, "max_episode_steps", "update_timesteps", "update_epochs",
                          "num_minibatches", "hidden_size", "action_std_decay_freq")
     require_dividing(args, "update_timesteps", "num_envs", "num_minibatches")
     require_positive(args, "actor_learning_rate", "critic_learning_rate", "clip_coef", "max_grad_norm", "target_kl")

@@ -1,5 +1,6 @@
 import importlib
 import os
+import signal
 
 import pytest
 
@@ -35,6 +36,15 @@ def pytest_generate_tests(metafunc):
     if "learning_seed" in metafunc.fixturenames:
         seeds = learning_seeds(metafunc.config)
         metafunc.parametrize("learning_seed", seeds, ids=[f"seed-{seed}" for seed in seeds])
+
+
+@pytest.fixture(autouse=True)
+def sigterm_handler_kept():
+    """A run in this process installs its SIGTERM handler and puts the one before back at its end;
+    one that a test leaves unfinished must not keep it for the tests after."""
+    before = signal.getsignal(signal.SIGTERM)
+    yield
+    signal.signal(signal.SIGTERM, before)
 
 
 def script(name: str):

@@ -8,6 +8,7 @@ import glob
 import json
 import os
 import re
+import resource
 import signal
 import subprocess
 import sys
@@ -23,7 +24,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing import runfolder
-from cleanrl_style.plumbing.checkpoints import CheckpointError, read_checkpoint
+from cleanrl_style.plumbing.checkpoints import CheckpointError, read_checkpoint, read_file
+from cleanrl_style.plumbing.runfolder import read_completed
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COUNTING_ENV_ID = "CountingEnv-v0"
@@ -31,6 +33,7 @@ FAILING_ENV_ID = "FailingEnv-v0"
 CHOICE_ENV_ID = "ChoiceEnv-v0"
 CONTINUOUS_CHOICE_ENV_ID = "ContinuousChoiceEnv-v0"
 INFINITE_REWARD_ENV_ID = "InfiniteRewardEnv-v0"
+FAILING_CONTINUOUS_ENV_ID = "FailingContinuousEnv-v0"  # Pendulum that raises
 
 
 class CountingEnv(gym.Env):
@@ -74,10 +77,10 @@ def hand_built_rollout(script, *action_dims):
 
 
 class FailingEnv(gym.Env):
-    """CartPole that raises at its 50th step, as a broken simulator would."""
+    """CartPole (or `env_id`) that raises at its 50th step, as a broken simulator would."""
 
-    def __init__(self):
-        self.env = gym.make("CartPole-v1")
+    def __init__(self, env_id: str = "CartPole-v1"):
+        self.env = gym.make(env_id)
         self.observation_space, self.action_space = self.env.observation_space, self.env.action_space
         self.steps = 0
 
@@ -144,7 +147,8 @@ class RunsCode:
 def register_test_envs() -> None:
     """The test envs above, registered in this process (a forked worker inherits them)."""
     entries = {COUNTING_ENV_ID: CountingEnv, FAILING_ENV_ID: FailingEnv, CHOICE_ENV_ID: ChoiceEnv,
-               CONTINUOUS_CHOICE_ENV_ID: lambda: ChoiceEnv(continuous=True), INFINITE_REWARD_ENV_ID: InfiniteRewardEnv}
+               CONTINUOUS_CHOICE_ENV_ID: lambda: ChoiceEnv(continuous=True), INFINITE_REWARD_ENV_ID: InfiniteRewardEnv,
+               FAILING_CONTINUOUS_ENV_ID: lambda: FailingEnv("Pendulum-v1")}
     for env_id, entry_point in entries.items():
         if env_id not in gym.registry:
             gym.register(env_id, entry_point=entry_point)
@@ -187,11 +191,14 @@ def assert_time_shares(run_dir: str, overlapping: bool = False) -> None:
     assert (shares > 0).all() and (totals <= 1.0 + 1e-6).all(), shares
 
 
-def run_from_shell(name: str, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv],
-        capture_output=True, text=True, timeout=timeout, cwd=ROOT,
-    )
+def run_from_shell(name: str, *argv: str, timeout: float = 120, test_envs: bool = False) -> subprocess.CompletedProcess:
+    """The script run as a process; with `test_envs`, as its __main__ with this file's test envs registered."""
+    script = os.path.join(ROOT, "cleanrl_style", f"{name}.py")
+    command = [sys.executable, script, *argv] if not test_envs else [sys.executable, "-c", (
+        "import runpy, sys; sys.path.insert(0, sys.argv[1]); import helpers; helpers.register_test_envs(); "
+        "sys.argv = sys.argv[2:]; runpy.run_path(sys.argv[0], run_name='__main__')"), os.path.dirname(__file__), script,
+        *argv]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
 # bad input that every script refuses in one line, before anything starts
@@ -272,25 +279,41 @@ def listening_addresses(pids: set[int]) -> set[str]:
     return addresses
 
 
-def assert_gone(pids: set[int], within: float = 5.0) -> None:
-    """Every process in `pids` has ended within `within` seconds: no orphan is left running."""
+def assert_gone(pids: set[int], within: float = 30.0) -> None:
+    """Every process in `pids` ends: no orphan is left running. The wait returns once they are
+    gone; `within` is only a ceiling, generous for a loaded 2-core machine."""
     deadline = time.monotonic() + within
     while (alive := pids & set(processes())) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not alive, f"processes left running: {sorted(alive)}"
 
 
+def command_line(pid: int) -> str:
+    """A process's arguments, NUL-separated ('' where it ended meanwhile)."""
+    try:
+        with open(f"/proc/{pid}/cmdline") as f:
+            return f.read()
+    except OSError:
+        return ""
+
+
+def processes_mentioning(text: str) -> set[int]:
+    """The live processes whose arguments hold `text` (a run's folder: the script and the processes
+    it forked, which keep its arguments)."""
+    return {pid for pid in processes() if text in command_line(pid)}
+
+
 def shared_memory_entries() -> set[str]:
     return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
 
 
-def start_run(name: str, argv: list[str], runs_dir) -> tuple[subprocess.Popen, list[str]]:
+def start_run(name: str, argv: list[str], runs_dir, preexec_fn=default_sigint) -> tuple[subprocess.Popen, list[str]]:
     """Start a script and return it, with the lines it printed, once it prints its first progress
     line (from inside the training loop, after an episode or an update was logged). Waiting for
     the line rather than a fixed time keeps a test right on a slow or loaded machine."""
     process = subprocess.Popen(
         [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint,
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=preexec_fn,
     )
     watchdog = threading.Timer(300, process.kill)  # a run that never prints fails the test, never hangs it
     watchdog.start()
@@ -310,6 +333,18 @@ def finish_run(process: subprocess.Popen, seen: list[str], runs_dir):
     out, err = process.communicate(timeout=60)
     (run_name,) = os.listdir(runs_dir)
     return process.returncode, "".join(seen) + out, err, os.path.join(runs_dir, str(run_name))
+
+
+def assert_a_raising_env_stops_the_run(script, args, capsys, **counts) -> None:
+    """A --pipeline run (`args`) whose env raises in the collector (FailingEnv, at its 50th step):
+    the run stops with one line naming the error, after the `counts` of its summary (what the
+    collector handed over before), not marked finished, the collector gone."""
+    summary = script.main(args)
+    assert summary["failure"] == "the collector process failed: RuntimeError: the simulator broke"
+    assert {name: summary[name] for name in counts} == counts
+    assert "the collector process failed: RuntimeError: the simulator broke; stopping the run" in capsys.readouterr().err
+    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
+    assert_gone(descendants(os.getpid()))
 
 
 def assert_a_killed_worker_stops_the_run(name: str, argv: list[str], runs_dir, worker: str) -> None:
@@ -332,13 +367,14 @@ def assert_a_killed_worker_stops_the_run(name: str, argv: list[str], runs_dir, w
 
 def assert_a_killed_learner_takes_its_workers(name: str, argv: list[str], runs_dir, workers: int) -> None:
     """SIGKILL a --pipeline run's learner: its `workers` processes (the second process and its env
-    processes) are gone within 2 seconds."""
+    processes) end with it. The kernel kills them at once (PR_SET_PDEATHSIG); the test waits for
+    them to be gone, and only a generous ceiling, for a loaded machine, fails it."""
     process, _ = start_run(name, [*argv, "--pipeline"], runs_dir)
     pids = descendants(process.pid)
     assert len(pids) == workers
     process.kill()
     process.wait()
-    assert_gone(pids, within=2.0)
+    assert_gone(pids)
 
 
 def interrupt_run(name: str, argv: list[str], runs_dir):
@@ -414,6 +450,8 @@ def assert_resume_goes_on_as_the_uninterrupted_run(script, make_args, runs_dir, 
         assert rest["episode_steps"][first["episodes"]] == first["global_step"] + ChoiceEnv.LENGTH * num_envs
     assert_curves_continue(rest["run_dir"], rest["episodes"])
     assert_marked_completed(rest)
+    resumed, _ = read_checkpoint(rest["run_dir"], script.SCRIPT.name)  # the resumed run's own checkpoint reads back
+    assert resumed["global_step"] == rest["global_step"]
 
 
 def assert_a_killed_run_resumes(name: str, argv: list[str], runs_dir, total: int) -> None:
@@ -480,13 +518,27 @@ def tensorboard_server(logdir, timeout: float = 60):
 
 
 def assert_marked_completed(summary: dict) -> None:
-    """A finished run's completed.json holds its summary's plain values (a sweep skips such runs)."""
+    """A finished run's completed.json (which a sweep skips runs by) agrees with what the run wrote
+    elsewhere on its own: its returns are the TensorBoard file's episodic returns, its last-100 and
+    best 100-episode means are those of these returns, its step is its last checkpoint's, its final
+    return the HParams metric's; and it is `summary`, the run's own account."""
     with open(os.path.join(summary["run_dir"], "completed.json")) as f:
         marked = json.load(f)
-    for key in ("run_dir", "global_step", "episodes", "sps", "mean_recent_return", "best_recent_return",
-                "best_recent_return_episode", "best_recent_return_step"):
-        assert marked[key] == summary[key], key
-    assert marked["interrupted"] is False
+    events = read_events(summary["run_dir"])
+    logged = events.Scalars("charts/episodic_return")
+    returns = np.array([event.value for event in logged])
+    assert marked["episodes"] == len(returns) > 0 and marked["episode_returns"] == pytest.approx(returns)
+    assert marked["episode_steps"] == [event.step for event in logged]
+    window = min(100, len(returns))
+    means = np.convolve(returns, np.ones(window) / window, mode="valid")
+    assert marked["mean_recent_return"] == pytest.approx(returns[-100:].mean(), rel=1e-6)
+    assert marked["best_recent_return"] == pytest.approx(means.max(), rel=1e-6)
+    assert marked["best_recent_return_episode"] == int(np.argmax(means >= means.max() - 1e-6 * abs(means.max()))) + window
+    assert [event.value for event in events.Scalars("hparams/final_return")] == pytest.approx([marked["mean_recent_return"]])
+    if marked["checkpoint"]:
+        assert read_file(marked["checkpoint"])["global_step"] == marked["global_step"]
+    assert marked["interrupted"] is False and marked["terminated"] is False and marked["failure"] is None
+    assert {key: value for key, value in summary.items() if key != "objects"} == marked
     assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json.partial"))
 
 
@@ -570,3 +622,87 @@ def write_returns(run_dir, returns, steps, episode_seconds=None, **summary_field
 def cli_args(script, argv: list[str]):
     """The Args that the script's command line makes of `argv` (the preset's name left out)."""
     return script.cli(argv)[0]
+
+
+def own_process_group() -> None:
+    default_sigint()
+    os.setpgrp()
+
+
+def terminate_run(name: str, argv: list[str], runs_dir, signals: int = 1, group: bool = False):
+    """Start a script, send it SIGTERM (`signals` times, a moment apart) once it prints its first
+    progress line, as a scheduler does before its SIGKILL, and return (exit status, stderr, run
+    folder). With `group` the signal goes to every process of the run (its process group, as
+    Slurm and systemd send it), else to the script alone (as Kubernetes and `kill` do). Every
+    process it started must be gone by then."""
+    process, seen = start_run(name, argv, runs_dir, own_process_group if group else default_sigint)
+    children = descendants(process.pid)
+    for _ in range(signals):
+        if group:
+            os.killpg(process.pid, signal.SIGTERM)
+        else:
+            process.send_signal(signal.SIGTERM)
+        time.sleep(0.02)
+    returncode, _, err, run_dir = finish_run(process, seen, runs_dir)
+    assert_gone(children)
+    return returncode, err, run_dir
+
+
+def assert_a_terminated_run_resumes_where_it_stopped(name: str, argv: list[str], runs_dir, more: int,
+                                                    signals: int = 1, group: bool = False) -> None:
+    """SIGTERM a run whose checkpoints are far apart: it finishes its vector step (PPO: its rollout
+    and update), writes a checkpoint at that step, says in one line where it stopped, which
+    checkpoint holds it and how to resume, and exits 143 unfinished, every process gone. Resumed
+    from the shell, it starts at that step (none lost) and goes on for `more` steps."""
+    before = shared_memory_entries()
+    returncode, err, run_dir = terminate_run(name, [*argv, "--checkpoint-frequency", "1000000000"], runs_dir, signals,
+                                             group)
+    assert returncode == 143 and "Traceback" not in err, err
+    line = err.strip().splitlines()[-1]
+    found = re.fullmatch(r"terminated \(SIGTERM\) at step (\d+); the checkpoint is (\S+); resume with: "
+                         rf"python cleanrl_style/{name}\.py --resume (\S+)", line)
+    assert found and found.group(2) == os.path.join(run_dir, "checkpoint.pt") and found.group(3) == run_dir, line
+    state, _ = read_checkpoint(run_dir, f"{name}.py")
+    stopped_at = int(found.group(1))
+    assert state["global_step"] == stopped_at > 0 and not os.path.exists(os.path.join(run_dir, "completed.json"))
+    assert shared_memory_entries() <= before
+    result = run_from_shell(name, "--resume", run_dir, "--total-timesteps", str(stopped_at + more), timeout=300)
+    assert result.returncode == 0, result.stderr
+    summary = read_completed(run_dir)
+    assert summary["resumed_at_step"] == stopped_at and summary["global_step"] >= stopped_at + more
+    assert_curves_continue(run_dir, summary["episodes"])
+
+
+def file_size_limit(limit: int):
+    """For Popen's preexec_fn: no file the run writes may grow past `limit` bytes, as on a full disk
+    (a write past it fails with EFBIG instead of the kernel's SIGXFSZ killing the process)."""
+
+    def preexec() -> None:
+        default_sigint()
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return preexec
+
+
+def assert_a_full_disk_stops_the_run_keeping_the_checkpoint_before(name: str, argv: list[str], runs_dir,
+                                                                  limit: int) -> None:
+    """Run a script whose checkpoints grow, with files limited to `limit` bytes, so that a later
+    checkpoint cannot be written: the run stops in one line naming the step and the checkpoint kept,
+    with no partial file left, exit status 1 and every process gone; the kept checkpoint resumes."""
+    process = subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=file_size_limit(limit))
+    _, err = process.communicate(timeout=300)
+    (run_dir,) = glob.glob(os.path.join(str(runs_dir), "*"))
+    assert process.returncode == 1 and "Traceback" not in err, err
+    line = err.strip().splitlines()[-1]
+    path = os.path.join(run_dir, "checkpoint.pt")
+    assert re.fullmatch(rf"cannot write a checkpoint at step \d+ \(File too large\); the last checkpoint, "
+                        rf"{re.escape(path)}, is kept", line), line
+    assert not glob.glob(os.path.join(run_dir, "*.partial")) and not os.path.exists(os.path.join(run_dir, "completed.json"))
+    assert_gone(processes_mentioning(str(runs_dir)))  # the collector and the env processes too
+    kept, _ = read_checkpoint(run_dir, f"{name}.py")
+    result = run_from_shell(name, "--resume", run_dir, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert read_completed(run_dir)["resumed_at_step"] == kept["global_step"]

@@ -3,9 +3,12 @@ writes its files. Its timings are benchmark output, never test assertions."""
 
 import json
 
+import pytest
+
 import checkpoint_cost
 
 
+@pytest.mark.slow
 def test_quick_mode_measures_every_checkpoint_and_writes_the_table(tmp_path):
     output = str(tmp_path / "checkpoint_cost")
     cases = ["ddqn:cartpole", "ppo:lunarlander-fast", "ppo_continuous:bipedalwalker-fast"]

@@ -2,8 +2,11 @@
 the one before kept, truncated and tampered files, the flags a resume may change, random
 streams, the stop on divergence, saved models and running statistics."""
 
+import errno
 import os
 import random
+import subprocess
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,7 +17,7 @@ from gymnasium.wrappers.utils import RunningMeanStd
 
 from cleanrl_style.plumbing import checkpoints
 from cleanrl_style.plumbing.checkpoints import CheckpointError
-from helpers import RunsCode
+from helpers import ROOT, RunsCode
 
 
 def state(step: int) -> dict:
@@ -149,3 +152,39 @@ def test_running_statistics_round_trip_through_a_model_and_a_report():
     assert checkpoints.saved_statistics(None) is None and checkpoints.running_statistics(None) is None
     assert checkpoints.statistics_values(None, "obs_") == {"obs_mean": None, "obs_var": None, "obs_count": None}
     assert checkpoints.running_statistics(checkpoints.statistics_values(None, "obs_"), "obs_") is None
+
+
+@pytest.mark.slow
+def test_a_write_that_fails_removes_its_partial_file_and_keeps_the_checkpoint_before(tmp_path):
+    checkpoints.write_checkpoint(str(tmp_path), state(1))
+    # a child process whose files may not grow past 4 KiB: the write fails as on a full disk
+    code = ("import errno, resource, signal, sys, torch; from cleanrl_style.plumbing import checkpoints; "
+            "signal.signal(signal.SIGXFSZ, signal.SIG_IGN); resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))\n"
+            "try: checkpoints.write_checkpoint(sys.argv[1], {'script': 'ppo.py', 'global_step': 2, "
+            "'weights': torch.zeros(10000)})\nexcept OSError as error: sys.exit(error.errno)")
+    child = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
+    assert child.returncode == errno.EFBIG, child.stderr
+    assert sorted(os.listdir(tmp_path)) == ["checkpoint.pt"]
+    assert checkpoints.read_checkpoint(str(tmp_path), "ppo.py")[0]["global_step"] == 1
+
+
+def test_load_model_takes_a_model_a_checkpoint_or_a_run_folder(tmp_path):
+    network = nn.Linear(3, 2)
+    saved = checkpoints.model("ppo.py", "CartPole-v1", hidden_size=8, agent=network.state_dict())
+    run_dir = str(tmp_path / "run")
+    os.makedirs(run_dir)
+    with pytest.raises(CheckpointError, match=r"the run folder has no saved model \(\*\.cleanrl_model\) and no checkpoint\.pt"):
+        checkpoints.read_model(run_dir, "ppo.py", "CartPole-v1", "agent")
+    path = checkpoints.write_checkpoint(run_dir, {"script": "ppo.py", "args": {}, "global_step": 7, "model": saved})
+    for given in (path, run_dir):  # an unfinished run: its checkpoint's model
+        read = checkpoints.read_model(given, "ppo.py", "CartPole-v1", "agent")
+        assert read["hidden_size"] == 8 and read["script"] == "ppo.py"
+        torch.testing.assert_close(read["agent"]["weight"], network.weight)
+    checkpoints.save_model(os.path.join(run_dir, "ppo.cleanrl_model"), "ppo.py", "CartPole-v1", hidden_size=16,
+                           agent=network.state_dict())
+    assert checkpoints.read_model(run_dir, "ppo.py", "CartPole-v1", "agent")["hidden_size"] == 16  # the saved model first
+    with pytest.raises(CheckpointError, match="not a model saved by ddqn.py --save-model, nor one of its checkpoints"):
+        checkpoints.read_model(path, "ddqn.py", "CartPole-v1", "q_network")
+    old = checkpoints.write_checkpoint(str(tmp_path), {"script": "ppo.py", "args": {}, "global_step": 3})
+    with pytest.raises(CheckpointError, match="a checkpoint written before checkpoints held their model"):
+        checkpoints.read_model(old, "ppo.py", "CartPole-v1", "agent")

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy import stats
 
 import claims
 import common
@@ -113,7 +114,45 @@ def test_bootstrap_intervals_on_cases_counted_by_hand():
     low, high = common.iqm_interval([1.0, 2.0, 3.0, 4.0, 5.0])
     assert 1.0 <= low < common.iqm([1.0, 2.0, 3.0, 4.0, 5.0]) < high <= 5.0
     assert common.difference_interval([10.0, 10.0], [0.0, 0.0]) == (10.0, 10.0)
-    assert common.iqm_interval([0.0, 10.0], seed=1) == common.iqm_interval([0.0, 10.0], seed=1)  # seeded
+
+
+
+def test_the_interval_is_the_95_percent_percentile_bootstrap_of_the_iqm():
+    # replayed independently: the same resamples (the generator's draws), scipy's IQM of each, the
+    # 2.5th and 97.5th percentiles; another confidence level, IQM or resampling differs
+    values = np.array([3.0, -1.0, 8.0, 2.5, 6.0, 0.5, 4.0])
+    draws = np.random.default_rng(7).integers(0, len(values), size=(common.BOOTSTRAP_SAMPLES, len(values)))
+    estimates = stats.trim_mean(values[draws], 0.25, axis=1)
+    assert common.iqm_interval(values, seed=7) == pytest.approx(tuple(np.percentile(estimates, [2.5, 97.5])), abs=1e-12)
+    assert common.iqm_interval(values, seed=7) == common.iqm_interval(values, seed=7)  # seeded
+    assert common.iqm_interval(values, seed=7) != common.iqm_interval(values, seed=8)
+    reference = np.array([1.0, 2.0, -3.0, 0.0, 5.0])
+    rng = np.random.default_rng(7)
+    first = values[rng.integers(0, len(values), size=(common.BOOTSTRAP_SAMPLES, len(values)))]
+    second = reference[rng.integers(0, len(reference), size=(common.BOOTSTRAP_SAMPLES, len(reference)))]
+    differences = stats.trim_mean(first, 0.25, axis=1) - stats.trim_mean(second, 0.25, axis=1)
+    assert common.difference_interval(values, reference, seed=7) == pytest.approx(
+        tuple(np.percentile(differences, [2.5, 97.5])), abs=1e-12)
+
+
+def test_the_statistics_agree_with_scipy_on_random_data():
+    rng = np.random.default_rng(0)
+    for n in range(1, 40):
+        values, reference = rng.normal(size=n), rng.integers(0, 4, size=rng.integers(1, 12)).astype(float)  # ties
+        assert common.iqm(values) == pytest.approx(stats.trim_mean(values, 0.25), abs=1e-12)
+        u = stats.mannwhitneyu(values.round(1), reference, alternative="two-sided").statistic
+        assert common.probability_of_improvement(values.round(1), reference) == pytest.approx(
+            u / (n * len(reference)), abs=1e-12)
+
+
+def test_the_interval_covers_the_true_iqm_about_95_times_in_100():
+    # 400 samples of 10 seeds from N(0, 1), whose IQM is 0: a 95% interval holds 0 in about 95% of
+    # them. The percentile bootstrap of 10 undercovers a little (about 90% here); a 50% or 99.95%
+    # interval, or one of another statistic, falls far outside [0.85, 0.99]
+    rng = np.random.default_rng(1)
+    bounds = [common.iqm_interval(rng.normal(size=10), reps=2000, seed=k) for k in range(400)]
+    covered = np.mean([low <= 0.0 <= high for low, high in bounds])
+    assert 0.85 <= covered <= 0.99, covered
 
 
 def test_probability_of_improvement_counts_ties_half():

@@ -99,6 +99,7 @@ def test_the_command_line_checks_the_args_and_a_model_before_anything_starts(cap
     one_line_exit(capsys, lambda: cli.command_line(SCRIPT, ["--seed", "9"], check, load), "--seed cannot be 9 here")
 
 
+@pytest.mark.slow
 def test_each_script_runs_as_a_file_and_as_a_module_with_the_same_help():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     commands = {(name, how): [sys.executable, *([os.path.join(root, "cleanrl_style", f"{name}.py")] if how == "file"

@@ -2,6 +2,7 @@
 environment, the CLI, the TensorBoard file, interruption and one learning run."""
 
 import dataclasses
+import inspect
 import json
 import os
 import re
@@ -14,10 +15,11 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing.checkpoints import read_checkpoint
-from cleanrl_style.plumbing.evaluation import evaluate
+from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
 from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
-                     assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
-                     assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run,
+                     assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_full_disk_stops_the_run_keeping_the_checkpoint_before,
+                     assert_a_killed_learner_takes_its_workers, assert_a_terminated_run_resumes_where_it_stopped,
+                     assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run, assert_a_raising_env_stops_the_run,
                      assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error, assert_gone,
                      assert_marked_completed, assert_presets_are_valid, assert_resume_goes_on_as_the_uninterrupted_run,
                      assert_seed_determines_run, assert_time_shares, cli_args, descendants, interrupt_run, read_events,
@@ -122,6 +124,25 @@ def test_gradient_step_descends_the_td_loss(ddqn):
     assert again < loss  # a small step against the gradient lowers the same batch's loss
 
 
+def test_the_gradient_step_takes_the_target_it_is_told(ddqn):
+    # the online network's argmax and the target network's disagree on the next state: the loss
+    # before the step is the MSE to van Hasselt's target, or with double_q=False to the max over the target
+    torch.manual_seed(0)
+    q_network, target_network = ddqn.QNetwork(4, 2, 16), ddqn.QNetwork(4, 2, 16)
+    batch = (torch.randn(32, 4), torch.randint(0, 2, (32,)), torch.randn(32), torch.randn(32, 4), torch.zeros(32))
+    with torch.no_grad():
+        q_taken = q_network(batch[0]).gather(1, batch[1].unsqueeze(1)).squeeze(1)
+        next_target, next_online = target_network(batch[3]), q_network(batch[3])
+        assert (next_online.argmax(1) != next_target.argmax(1)).any()
+    for double_q, next_value in [(True, next_target.gather(1, next_online.argmax(1, keepdim=True)).squeeze(1)),
+                                 (False, next_target.max(1).values)]:
+        network = ddqn.QNetwork(4, 2, 16)
+        network.load_state_dict(q_network.state_dict())
+        optimizer = torch.optim.SGD(network.parameters(), lr=0.0)  # the loss as it was, the weights left alone
+        loss, _ = ddqn.gradient_step(network, target_network, optimizer, batch, 0.9, double_q=double_q)
+        torch.testing.assert_close(loss, torch.mean((q_taken - (batch[2] + 0.9 * next_value)) ** 2))
+
+
 def test_steps_crossed_counts_every_multiple_in_a_jump(ddqn):
     assert ddqn.steps_crossed(0, 4, 4) == 1
     assert ddqn.steps_crossed(3, 4, 4) == 1
@@ -175,6 +196,76 @@ def test_truncation_is_stored_as_not_terminal(ddqn, tmp_path):
 def test_total_timesteps_stops_before_total_episodes(ddqn, tmp_path):
     summary = ddqn.main(counting_args(ddqn, tmp_path, num_envs=1, total_timesteps=5, total_episodes=100))
     assert summary["global_step"] == 5 and summary["episodes"] == 1  # one 3-step episode, then 2 steps
+
+
+def loop_args(ddqn, runs_dir, *flags):
+    """ChoiceEnv in one env: 40 steps of 5-step episodes, batches of 4, a gradient step every 2 steps."""
+    return cli_args(ddqn, ["--env-id", CHOICE_ENV_ID, "--runs-dir", str(runs_dir), "--total-timesteps", "40",
+                           "--max-episode-steps", "5", "--batch-size", "4", "--buffer-size", "40", "--train-frequency", "2",
+                           "--epsilon-decay", "0.7", "--start-e", "0.9", "--end-e", "0.1", *flags])
+
+
+@pytest.mark.parametrize("learning_starts, steps", [(0, 20 - 1), (20, 20 - 9)])
+def test_learning_starts_after_learning_starts_steps(ddqn, tmp_path, learning_starts, steps):
+    # a gradient step per multiple of f=2 crossed from the vector step that first meets the start (and
+    # a batch of 4 stored: at step 4): from step 3 (multiple 1 of 20 crossed before) or step 19 (9)
+    summary = ddqn.main(loop_args(ddqn, tmp_path, "--learning-starts", str(learning_starts)))
+    assert summary["global_step"] == 40 and summary["gradient_steps"] == steps
+
+
+def test_the_target_network_is_synced_every_c_environment_steps(ddqn, tmp_path):
+    # C=8: synced at step 40 after that step's gradient step, the target is the online network; synced
+    # at 40 before the gradient step of 42, it is not. C=16: last synced at 32, the target is the
+    # online network of the same run stopped at 32. Never synced (C beyond the run), it is the
+    # network as it was made
+    def weights_equal(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters()))
+
+    def run(folder, every, *flags):
+        return ddqn.main(loop_args(ddqn, tmp_path / folder, "--target-network-frequency", str(every), *flags))["objects"]
+
+    at_40 = run("a", 8)
+    assert weights_equal(at_40["q_network"], at_40["target_network"])
+    after_40 = run("b", 8, "--total-timesteps", "42")
+    assert not weights_equal(after_40["q_network"], after_40["target_network"])
+    every_16, stopped_at_32 = run("c", 16), run("d", 16, "--total-timesteps", "32")
+    assert weights_equal(every_16["target_network"], stopped_at_32["q_network"])
+    assert not weights_equal(every_16["target_network"], every_16["q_network"])
+    never = run("e", 1000)
+    torch.manual_seed(1)  # as the run seeds torch before it makes the online network, the target's copy
+    assert weights_equal(never["target_network"], ddqn.QNetwork(2, 2, 64))
+    assert not weights_equal(never["target_network"], never["q_network"])
+
+
+def test_epsilon_decays_once_per_episode_in_the_loop(ddqn, tmp_path):
+    summary = ddqn.main(loop_args(ddqn, tmp_path))
+    logged = read_events(summary["run_dir"]).Scalars("charts/epsilon")
+    assert [event.step for event in logged] == summary["episode_steps"] == [5, 10, 15, 20, 25, 30, 35, 40]
+    assert [event.value for event in logged] == pytest.approx([max(0.1, 0.9 * 0.7**k) for k in range(1, 9)])
+
+
+def test_the_loop_takes_the_target_double_q_names(ddqn, tmp_path, monkeypatch):
+    told = []
+    step = ddqn.gradient_step
+
+    def recorded(*arguments, **keywords):
+        told.append(inspect.signature(step).bind(*arguments, **keywords).arguments["double_q"])
+        return step(*arguments, **keywords)
+
+    monkeypatch.setattr(ddqn, "gradient_step", recorded)
+    for flag, double_q in [("--double-q", True), ("--no-double-q", False)]:
+        told.clear()
+        summary = ddqn.main(loop_args(ddqn, tmp_path / flag, flag))
+        assert told == [double_q] * summary["gradient_steps"] and told
+
+
+def test_the_run_flags_take_effect(ddqn, tmp_path):
+    summary = ddqn.main(loop_args(ddqn, tmp_path, "--exp-name", "mine", "--torch-threads", "2",
+                                  "--no-torch-deterministic"))
+    assert os.path.basename(summary["run_dir"]).startswith(f"{CHOICE_ENV_ID}__mine__1__")
+    assert torch.get_num_threads() == 2 and not torch.backends.cudnn.deterministic
+    ddqn.main(loop_args(ddqn, tmp_path / "again"))  # the defaults: one thread, deterministic
+    assert torch.get_num_threads() == 1 and torch.backends.cudnn.deterministic
 
 
 # --- presets and command line -----------------------------------------------------------------
@@ -279,6 +370,7 @@ def test_bad_input_is_one_line_and_exit_2(ddqn, capsys, argv, message):
     assert_cli_error(ddqn, argv, message, capsys)
 
 
+@pytest.mark.slow
 def test_bad_input_from_the_shell_gives_no_traceback(tmp_path):
     result = run_from_shell("ddqn", "cartpole", "--env-id", "NoSuchEnv-v0", "--runs-dir", str(tmp_path))
     assert result.returncode == 2
@@ -293,7 +385,9 @@ def test_bad_input_from_the_shell_gives_no_traceback(tmp_path):
 @pytest.mark.parametrize("vector_mode", ["sync", "async", "native", "envpool"])
 def test_short_run_writes_every_tag(ddqn, tmp_path, vector_mode):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--num-envs", "2", "--vector-mode", vector_mode))
-    assert summary["global_step"] >= 1200 and summary["gradient_steps"] >= 250
+    # a gradient step per multiple of f=4 crossed once the memory holds a batch of 16: the vector step
+    # that first brings it to 16 starts at step 14 or 15 (2 envs), so the steps from 16 on count
+    assert summary["global_step"] in (1200, 1201) and summary["gradient_steps"] == summary["global_step"] // 4 - 3
     assert os.path.dirname(summary["run_dir"]) == str(tmp_path)
     assert os.path.basename(summary["run_dir"]).startswith("CartPole-v1__ddqn-cartpole__1__")
     assert TAGS <= scalar_tags(summary["run_dir"])
@@ -315,6 +409,7 @@ def test_hyperparameter_table_has_a_row_per_field(ddqn, tmp_path):
         assert f"|{field.name}|" in text
 
 
+@pytest.mark.slow
 def test_same_seed_same_returns(ddqn, tmp_path):
     assert_seed_determines_run(ddqn, lambda seed: short_args(ddqn, tmp_path, "--seed", seed), "q_network")
 
@@ -335,15 +430,21 @@ def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
     with open(os.path.join(evaluated["run_dir"], "eval.json")) as f:
         assert json.load(f)["returns"] == summary["eval_returns"]
     assert len(read_events(evaluated["run_dir"]).Scalars("eval/episodic_return")) == 3
+    # the run's checkpoint holds the network it ended with: it evaluates the same, with no budget
+    checkpoint = os.path.join(summary["run_dir"], "checkpoint.pt")
+    again = ddqn.evaluate_saved_model(short_args(ddqn, tmp_path / "eval", "--load-model", checkpoint,
+                                                 "--eval-episodes", "3", "--total-timesteps", "0"))
+    assert again["returns"] == summary["eval_returns"]
 
 
 def test_eval_stochastic_explores_at_end_e(ddqn, tmp_path):
+    # epsilon-greedy at --end-e, not --start-e: at an end of 0 it is the greedy policy, at 1 another
     summary = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--total-timesteps", "50"))
-    flags = ["--load-model", summary["model_path"], "--eval-episodes", "3"]
+    flags = ["--load-model", summary["model_path"], "--eval-episodes", "3", "--start-e", "1.0"]
     greedy = ddqn.evaluate_saved_model(short_args(ddqn, tmp_path / "a", *flags))
-    random_policy = ddqn.evaluate_saved_model(short_args(ddqn, tmp_path / "b", *flags, "--eval-stochastic",
-                                                         "--end-e", "1.0", "--start-e", "1.0"))
-    assert not random_policy["deterministic"] and random_policy["returns"] != greedy["returns"]
+    at_end_0 = ddqn.evaluate_saved_model(short_args(ddqn, tmp_path / "b", *flags, "--eval-stochastic", "--end-e", "0"))
+    at_end_1 = ddqn.evaluate_saved_model(short_args(ddqn, tmp_path / "c", *flags, "--eval-stochastic", "--end-e", "1"))
+    assert not at_end_0["deterministic"] and at_end_0["returns"] == greedy["returns"] != at_end_1["returns"]
 
 
 def test_a_model_of_another_env_or_script_is_refused_in_one_line(ddqn, ppo, tmp_path, capsys):
@@ -383,6 +484,7 @@ def test_a_pipelined_run_resumes_from_its_checkpoint(ddqn, tmp_path):
         exact=False)
 
 
+@pytest.mark.slow
 def test_a_killed_pipelined_run_resumes_from_its_checkpoint(tmp_path):
     assert_a_killed_run_resumes("ddqn", ["cartpole-fast", "--pipeline", "--total-timesteps", "60000",
                                          "--checkpoint-frequency", "10000"], tmp_path, 60000)
@@ -412,6 +514,7 @@ def test_resuming_with_other_flags_names_the_flag(ddqn, tmp_path, capsys):
     assert args.env_id == CHOICE_ENV_ID and args.batch_size == 4 and args.total_timesteps == 60
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     assert_a_killed_run_resumes("ddqn", ["cartpole", "--total-timesteps", "6000", "--checkpoint-frequency", "1000"],
                                 tmp_path, 6000)
@@ -444,8 +547,9 @@ def test_cartpole_episodes_count_each_real_step_once(ddqn, tmp_path, vector_mode
 
 def test_evaluation_is_greedy_unless_asked_to_sample(ddqn, tmp_path):
     # a Q network that prefers action 1 (paid 1 in ChoiceEnv) by a hair everywhere: greedy, every
-    # 5-step episode returns 5; epsilon-greedy at 1.0 acts at random
-    args = choice_args(ddqn, tmp_path, "--eval-episodes", "4")
+    # 5-step episode returns 5; epsilon-greedy at --end-e 0.25 (from a --start-e of 1) explores on a
+    # quarter of its draws, each a random action: the returns the same draws give, by hand
+    args = choice_args(ddqn, tmp_path, "--eval-episodes", "4", "--start-e", "1.0", "--end-e", "0.25")
     q_network = ddqn.QNetwork(2, 2, 8)
     with torch.no_grad():
         for parameter in q_network.parameters():
@@ -454,9 +558,13 @@ def test_evaluation_is_greedy_unless_asked_to_sample(ddqn, tmp_path):
     writer = SummaryWriter(str(tmp_path / "eval"))
     greedy = evaluate(args, writer, str(tmp_path), *ddqn.evaluation_policy(q_network, args, torch.device("cpu")))
     assert greedy == [5.0] * 4
-    sampled = dataclasses.replace(args, eval_stochastic=True, end_e=1.0)
+    sampled = dataclasses.replace(args, eval_stochastic=True)
+    rng, expected = np.random.default_rng(args.seed + EVAL_SEED_OFFSET), []
+    for _ in range(4):
+        expected.append(float(sum(int(rng.integers(2)) if rng.random() < 0.25 else 1 for _ in range(5))))
+    assert 5.0 > min(expected)  # the draws explore and pick action 0 somewhere
     assert evaluate(sampled, writer, str(tmp_path), *ddqn.evaluation_policy(q_network, sampled, torch.device("cpu"))) \
-        != [5.0] * 4
+        == expected
     writer.close()
 
 
@@ -472,6 +580,7 @@ def test_capture_video_writes_the_first_envs_episodes(ddqn, tmp_path):
     assert {"rl-video-episode-0.mp4", "rl-video-episode-1.mp4"} <= set(videos)
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     returncode, out, err, run_dir = interrupt_run("ddqn", ["cartpole", "--save-model", "--total-episodes", "100000"],
                                                   tmp_path)
@@ -489,6 +598,7 @@ def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
 # --- --pipeline: a collector process beside the learner ---------------------------------------------
 
 
+@pytest.mark.slow
 def test_pipelined_run_holds_the_replay_ratio_and_logs_every_tag(ddqn, tmp_path):
     before = shared_memory_entries()
     summary = ddqn.main(*ddqn.cli(["cartpole-fast", "--pipeline", "--total-timesteps", "20000", "--save-model",
@@ -514,14 +624,12 @@ def test_pipelined_run_holds_the_replay_ratio_and_logs_every_tag(ddqn, tmp_path)
 
 
 def test_an_env_that_raises_in_the_collector_stops_the_run(ddqn, tmp_path, capsys):
-    summary = ddqn.main(dataclasses.replace(short_args(ddqn, tmp_path, "--pipeline"), env_id=FAILING_ENV_ID))
-    assert summary["failure"] == "the collector process failed: RuntimeError: the simulator broke"
-    assert summary["global_step"] == 49  # the steps it took and stored before
-    assert "the collector process failed: RuntimeError: the simulator broke; stopping the run" in capsys.readouterr().err
-    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
-    assert_gone(descendants(os.getpid()))
+    # the steps it took and stored before
+    args = dataclasses.replace(short_args(ddqn, tmp_path, "--pipeline"), env_id=FAILING_ENV_ID)
+    assert_a_raising_env_stops_the_run(ddqn, args, capsys, global_step=49)
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
     before = shared_memory_entries()
     returncode, out, err, run_dir = interrupt_run(
@@ -534,14 +642,47 @@ def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
     assert shared_memory_entries() <= before
 
 
+@pytest.mark.slow
 def test_a_killed_collector_stops_the_learner_with_one_line(tmp_path):
     assert_a_killed_worker_stops_the_run("ddqn", ["cartpole-fast"], tmp_path, "collector")
 
 
+@pytest.mark.slow
 def test_a_killed_learner_takes_its_collector_with_it(tmp_path):
     # the collector and its two env processes
     assert_a_killed_learner_takes_its_workers("ddqn", ["cartpole-fast", "--num-envs", "2", "--vector-mode", "async"],
                                              tmp_path, workers=3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
+def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path, pipeline):
+    assert_a_terminated_run_resumes_where_it_stopped(
+        "ddqn", ["cartpole-fast", "--pipeline" if pipeline else "--no-pipeline"], tmp_path, 2000)
+
+
+# cartpole-fast's checkpoints grow with its replay memory: about 80 KB at step 1000, 130 KB at
+# 2000, so with files held under 100 KB the second cannot be written
+@pytest.mark.slow
+@pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
+def test_a_full_disk_stops_the_run_keeping_the_checkpoint_before(tmp_path, pipeline):
+    assert_a_full_disk_stops_the_run_keeping_the_checkpoint_before(
+        "ddqn", ["cartpole-fast", "--total-timesteps", "3000", "--checkpoint-frequency", "1000",
+                 "--pipeline" if pipeline else "--no-pipeline"], tmp_path, limit=100_000)
+
+
+@pytest.mark.slow
+def test_an_infinite_reward_stops_a_pipelined_run_and_exits_1_from_the_shell(tmp_path):
+    result = run_from_shell("ddqn", "--env-id", INFINITE_REWARD_ENV_ID, "--runs-dir", str(tmp_path), "--pipeline",
+                            "--total-timesteps", "20000", "--checkpoint-frequency", "100", "--learning-starts", "0",
+                            "--batch-size", "4", "--max-episode-steps", "5", test_envs=True)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert re.search(r"diverged at step (\d+) \(.*\); the last good checkpoint is .*checkpoint\.pt; stopping the run at "
+                     r"step \d+\n", result.stderr), result.stderr
+    (run_dir,) = [os.path.join(tmp_path, name) for name in os.listdir(tmp_path)]
+    state, _ = read_checkpoint(run_dir, "ddqn.py")
+    assert all(torch.isfinite(v).all() for v in state["q_network"].values())
+    assert not os.path.exists(os.path.join(run_dir, "completed.json"))
 
 
 # --- learning -----------------------------------------------------------------------------------
@@ -561,6 +702,7 @@ def test_cartpole_bars_lie_below_every_measured_seed():
     assert_bars_below_every_measured_seed("ddqn:cartpole", CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
 
 
+@pytest.mark.slow
 def test_cartpole_preset_learns(ddqn, tmp_path, learning_seed):
     summary = ddqn.main(*ddqn.cli(["cartpole", "--seed", str(learning_seed), "--runs-dir", str(tmp_path)]))
     assert summary["episodes"] == 500

@@ -2,8 +2,13 @@
 rollout on a hand-countable environment, the CLI, the TensorBoard file and one learning run."""
 
 import dataclasses
+import errno
+import glob
 import json
 import os
+import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -11,15 +16,18 @@ import torch
 
 from torch.utils.tensorboard import SummaryWriter
 
+from cleanrl_style.plumbing import training
 from cleanrl_style.plumbing.checkpoints import read_checkpoint, read_file
-from cleanrl_style.plumbing.evaluation import evaluate
-from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
+from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
+from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID, ROOT,
                      assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
-                     assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run,
-                     assert_bars_below_every_measured_seed, assert_resume_goes_on_as_the_uninterrupted_run,
+                     assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run, assert_a_raising_env_stops_the_run,
+                     assert_a_terminated_run_resumes_where_it_stopped, assert_bars_below_every_measured_seed,
+                     assert_resume_goes_on_as_the_uninterrupted_run,
                      assert_cartpole_learned, assert_cli_error, assert_gone, assert_marked_completed,
                      assert_pipeline_hands_over_serial_rollouts, assert_presets_are_valid, assert_seed_determines_run,
-                     assert_time_shares, cli_args, descendants, hand_built_rollout, interrupt_run, read_events, scalar_tags,
+                     assert_time_shares, cli_args, descendants, file_size_limit, hand_built_rollout, interrupt_run,
+                     read_events, scalar_tags,
                      shared_memory_entries, text_tags)
 
 TAGS = {
@@ -181,6 +189,59 @@ def test_observations_are_normalised_by_their_running_statistics_and_clipped(ppo
     np.testing.assert_array_equal(normalised[2], [10.0, -10.0])
 
 
+def batch_of_the_agents_own(ppo, agent, size=16, advantages=None):
+    """A batch whose log-probabilities are the agent's own, so that the first step's ratio is 1."""
+    generator = torch.Generator().manual_seed(0)
+    obs, actions = torch.randn(size, 3, generator=generator), torch.randint(0, 2, (size,), generator=generator)
+    with torch.no_grad():
+        logprobs, _, _ = agent.policy_and_value(obs, actions)
+    advantages = torch.randn(size, generator=generator) if advantages is None else advantages
+    return obs, actions, logprobs, advantages, torch.randn(size, generator=generator)
+
+
+def adam_steps(optimizer) -> int:
+    return int(next(iter(optimizer.state.values()))["step"])
+
+
+@pytest.mark.parametrize("epochs, minibatches, target_kl, steps", [(3, 4, None, 12), (3, 1, None, 3),
+                                                                   (3, 4, 1e-12, 4)])
+def test_an_update_takes_epochs_times_minibatches_steps_unless_the_kl_stops_it(ppo, epochs, minibatches, target_kl,
+                                                                                steps):
+    # a KL bar no step stays under ends the update after its first epoch
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 2, 8)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-2)
+    args = dataclasses.replace(ppo.Args(), update_epochs=epochs, num_minibatches=minibatches, target_kl=target_kl)
+    ppo.update_agent(agent, optimizer, batch_of_the_agents_own(ppo, agent), args, np.random.default_rng(0))
+    assert adam_steps(optimizer) == steps
+
+
+def test_advantages_are_normalised_per_minibatch_when_asked(ppo):
+    # at the first step the ratio is 1, so the policy loss is -mean(A): 0 once A is normalised
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 2, 8)
+    advantages = torch.arange(16.0) + 5.0
+    batch = batch_of_the_agents_own(ppo, agent, advantages=advantages)
+    for norm_adv, expected in [(False, -advantages.mean().item()), (True, 0.0)]:
+        args = dataclasses.replace(ppo.Args(), update_epochs=1, num_minibatches=1, norm_adv=norm_adv)
+        stats = ppo.update_agent(agent, torch.optim.SGD(agent.parameters(), lr=0.0), batch, args,
+                                 np.random.default_rng(0))
+        assert stats["policy_loss"] == pytest.approx(expected, abs=1e-5)
+
+
+def test_the_gradient_is_clipped_to_max_grad_norm(ppo):
+    # one SGD step of lr 1 moves the weights by the gradient itself: by max_grad_norm where it clips
+    for max_grad_norm in (None, 0.05):
+        torch.manual_seed(0)
+        agent = ppo.Agent(3, 2, 8)
+        before = torch.cat([p.detach().clone().ravel() for p in agent.parameters()])
+        args = dataclasses.replace(ppo.Args(), update_epochs=1, num_minibatches=1, max_grad_norm=max_grad_norm)
+        ppo.update_agent(agent, torch.optim.SGD(agent.parameters(), lr=1.0), batch_of_the_agents_own(ppo, agent), args,
+                         np.random.default_rng(0))
+        moved = (torch.cat([p.detach().ravel() for p in agent.parameters()]) - before).norm().item()
+        assert moved == pytest.approx(0.05, rel=1e-4) if max_grad_norm else moved > 0.5
+
+
 # --- the rollout on a hand-countable environment -------------------------------------------
 
 
@@ -293,13 +354,25 @@ def test_beyond_the_report_flags_run(ppo, tmp_path):
     lrs = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/actor_learning_rate")]
     assert lrs == pytest.approx([3e-4, 1.5e-4])  # annealed linearly over the 2 updates
     saved = torch.load(summary["model_path"], weights_only=True)
-    assert saved["obs_rms"]["count"] > 1700 and len(summary["eval_returns"]) == 2
+    # the statistics of every observation the run saw: the first, then one a step over its 2 x 900 steps
+    assert saved["obs_rms"]["count"] == pytest.approx(1e-4 + 1 + 1800) and len(summary["eval_returns"]) == 2
+
+
+def test_the_critics_learning_rate_and_the_width_take_effect(ppo, tmp_path):
+    summary = ppo.main(short_args(ppo, tmp_path, "--critic-learning-rate", "0.002", "--hidden-size", "16",
+                                  "--total-timesteps", "900"))
+    agent = summary["objects"]["agent"]
+    assert [layer.out_features for layer in agent.critic if isinstance(layer, torch.nn.Linear)] == [16, 16, 1]
+    assert [layer.out_features for layer in agent.actor if isinstance(layer, torch.nn.Linear)] == [16, 16, 2]
+    state, _ = read_checkpoint(summary["run_dir"], "ppo.py")
+    assert [group["lr"] for group in state["optimizer"]["param_groups"]] == [3e-4, 0.002]
 
 
 def test_same_seed_same_returns(ppo, tmp_path):
     assert_seed_determines_run(ppo, lambda seed: short_args(ppo, tmp_path, "--seed", seed), "agent")
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_the_log_and_saves_the_model(tmp_path):
     returncode, out, err, run_dir = interrupt_run("ppo", ["cartpole", "--save-model"], tmp_path)
     assert returncode == 130 and "Traceback" not in err, err
@@ -337,6 +410,7 @@ def test_a_bad_checkpoint_falls_back_or_is_refused(ppo, tmp_path, capsys):
         ppo, lambda runs_dir: choice_args(ppo, runs_dir, "--checkpoint-frequency", "24"), tmp_path, capsys)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, pipeline):
     argv = ["cartpole", "--total-timesteps", "20000", "--update-timesteps", "1000", "--checkpoint-frequency", "3000",
@@ -346,7 +420,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, pipeline):
 
 def test_a_saved_model_evaluates_with_its_saved_statistics(ppo, tmp_path):
     trained = ppo.main(short_args(ppo, tmp_path, "--norm-obs", "--save-model", "--eval-episodes", "3"))
-    assert read_file(trained["model_path"])["obs_rms"]["count"] > 1000
+    assert read_file(trained["model_path"])["obs_rms"]["count"] == pytest.approx(1e-4 + 1 + 1800)
     evaluated = ppo.evaluate_saved_model(short_args(ppo, tmp_path / "eval", "--norm-obs", "--load-model",
                                                     trained["model_path"], "--eval-episodes", "3"))
     assert evaluated["returns"] == trained["eval_returns"] and evaluated["deterministic"]
@@ -354,7 +428,24 @@ def test_a_saved_model_evaluates_with_its_saved_statistics(ppo, tmp_path):
         assert json.load(f)["returns"] == trained["eval_returns"]
     sampled = ppo.evaluate_saved_model(short_args(ppo, tmp_path / "sampled", "--load-model", trained["model_path"],
                                                   "--eval-episodes", "3", "--eval-stochastic"))
-    assert not sampled["deterministic"] and sampled["returns"] != trained["eval_returns"]
+    assert not sampled["deterministic"]  # what sampling draws: test_evaluation_is_greedy_unless_asked_to_sample
+
+
+def test_a_checkpoint_or_a_run_folder_evaluates_as_its_model(ppo, tmp_path, capsys):
+    # a finished run's checkpoint holds the model it ended with: the same returns as the saved model,
+    # from the checkpoint file, from the run folder (its model), and with no training budget at all
+    trained = ppo.main(short_args(ppo, tmp_path, "--norm-obs", "--save-model", "--eval-episodes", "3"))
+    flags = ["--norm-obs", "--eval-episodes", "3", "--total-timesteps", "0"]
+    for target in (os.path.join(trained["run_dir"], "checkpoint.pt"), trained["run_dir"]):
+        evaluated = ppo.evaluate_saved_model(cli_args(ppo, ["cartpole", "--runs-dir", str(tmp_path / "eval"), *flags,
+                                                            "--load-model", target]))
+        assert evaluated["returns"] == trained["eval_returns"]
+    os.remove(trained["model_path"])  # a folder without a model: its checkpoint's
+    evaluated = ppo.evaluate_saved_model(cli_args(ppo, ["cartpole", "--runs-dir", str(tmp_path / "eval"), *flags,
+                                                        "--load-model", trained["run_dir"]]))
+    assert evaluated["returns"] == trained["eval_returns"]
+    assert_cli_error(ppo, ["cartpole", "--load-model", __file__], "cannot be read", capsys)
+    assert_cli_error(ppo, ["cartpole", "--total-timesteps", "0"], "--total-timesteps must be at least 1", capsys)
 
 
 def test_a_model_of_another_env_or_script_is_refused_in_one_line(ppo, ppo_continuous, tmp_path, capsys):
@@ -376,6 +467,18 @@ def test_an_infinite_reward_stops_the_run_naming_the_step(ppo, tmp_path):
     assert not os.path.exists(summary["model_path"])  # a diverged agent is not saved
 
 
+@pytest.mark.filterwarnings("ignore:invalid value encountered")
+def test_an_infinite_reward_stops_a_pipelined_run_and_its_collector(ppo, tmp_path, capsys):
+    summary = ppo.main(choice_args(ppo, tmp_path, "--env-id", INFINITE_REWARD_ENV_ID, "--total-timesteps", "4000",
+                                   "--checkpoint-frequency", "100", "--no-norm-reward", "--pipeline"))
+    assert re.fullmatch(r"diverged at step \d+ \(.*\); the last good checkpoint is .*checkpoint\.pt", summary["failure"])
+    assert f"{summary['failure']}; stopping the run at step " in capsys.readouterr().err
+    state, _ = read_checkpoint(summary["run_dir"], "ppo.py")
+    assert state["global_step"] <= 400 and all(torch.isfinite(v).all() for v in state["agent"].values())
+    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
+    assert_gone(descendants(os.getpid()))
+
+
 @pytest.mark.parametrize("vector_mode", ["native", "envpool"])
 def test_cartpole_episodes_count_each_real_step_once(ppo, tmp_path, vector_mode):
     # CartPole pays 1 per step: an episode's length equals its return unless an autoreset step were counted
@@ -390,7 +493,7 @@ def test_cartpole_episodes_count_each_real_step_once(ppo, tmp_path, vector_mode)
 
 def test_evaluation_is_greedy_unless_asked_to_sample(ppo, tmp_path):
     # an actor that prefers action 1 (paid 1 in ChoiceEnv) by a hair: greedy, every 5-step episode
-    # returns 5; sampled, close to a fair coin
+    # returns 5; sampled, the actions the evaluation's draws give, by hand, from softmax([0, 0.01])
     args = choice_args(ppo, tmp_path, "--eval-episodes", "4")
     agent = ppo.Agent(2, 2, 8)
     with torch.no_grad():
@@ -401,11 +504,16 @@ def test_evaluation_is_greedy_unless_asked_to_sample(ppo, tmp_path):
     greedy = evaluate(args, writer, str(tmp_path), *ppo.evaluation_policy(agent, None, args, torch.device("cpu")))
     assert greedy == [5.0] * 4
     sampled = dataclasses.replace(args, eval_stochastic=True)
+    probs = torch.softmax(torch.tensor([0.0, 0.01], dtype=torch.float64), -1).numpy()
+    rng = np.random.default_rng(args.seed + EVAL_SEED_OFFSET)
+    expected = [float(sum(rng.choice(2, p=probs / probs.sum()) for _ in range(5))) for _ in range(4)]
+    assert min(expected) < 5.0
     assert evaluate(sampled, writer, str(tmp_path), *ppo.evaluation_policy(agent, None, sampled, torch.device("cpu"))) \
-        != [5.0] * 4
+        == expected
     writer.close()
 
 
+@pytest.mark.slow
 def test_capture_video_writes_the_first_envs_episodes(ppo, tmp_path):
     summary = ppo.main(short_args(ppo, tmp_path, "--total-timesteps", "300", "--update-timesteps", "100",
                                   "--capture-video"))
@@ -433,7 +541,9 @@ def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo, tmp_path):
     returns = [event.value for event in events.Scalars("charts/episodic_return")]
     assert returns == pytest.approx(summary["episode_returns"])
     assert_time_shares(summary["run_dir"], overlapping=True)
-    assert torch.load(summary["model_path"], weights_only=True)["obs_rms"]["count"] > 1700
+    # the statistics as of the last rollout handed over, not of the one in flight: 2 first observations
+    # and 2 a step over 6 rollouts of 150 steps
+    assert torch.load(summary["model_path"], weights_only=True)["obs_rms"]["count"] == pytest.approx(1e-4 + 2 + 1800)
     assert_marked_completed(summary)
     assert_gone(descendants(os.getpid()))
     assert shared_memory_entries() <= before
@@ -445,17 +555,13 @@ def test_serial_run_logs_no_lag(ppo, tmp_path):
 
 
 def test_an_env_that_raises_in_the_collector_stops_the_run(ppo, tmp_path, capsys):
+    # the rollouts it handed over before, 20 steps each
     args = dataclasses.replace(short_args(ppo, tmp_path, "--pipeline", "--update-timesteps", "20"),
                                env_id=FAILING_ENV_ID)
-    summary = ppo.main(args)
-    assert summary["failure"] == "the collector process failed: RuntimeError: the simulator broke"
-    assert summary["updates"] == 2  # the rollouts it handed over before, 20 steps each
-    err = capsys.readouterr().err
-    assert "the collector process failed: RuntimeError: the simulator broke; stopping the run" in err
-    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
-    assert_gone(descendants(os.getpid()))
+    assert_a_raising_env_stops_the_run(ppo, args, capsys, updates=2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("vector_mode", ["sync", "async"])
 def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path, vector_mode):
     before = shared_memory_entries()
@@ -467,10 +573,75 @@ def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path, vector_mode):
     assert shared_memory_entries() <= before
 
 
+@pytest.mark.slow
+def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path):
+    # to the script alone, as Kubernetes and `kill` send it; the second, a moment later, lands
+    # while the checkpoint is being written and leaves it whole
+    assert_a_terminated_run_resumes_where_it_stopped("ppo", ["cartpole", "--num-envs", "2", "--no-pipeline"], tmp_path, 3000,
+                                                     signals=2)
+
+
+@pytest.mark.slow
+def test_sigterm_to_every_process_of_a_pipelined_run_stops_it_the_same_way(tmp_path):
+    # as Slurm and systemd send it: the learner, its collector and their two env processes
+    assert_a_terminated_run_resumes_where_it_stopped(
+        "ppo", ["cartpole", "--num-envs", "2", "--vector-mode", "async", "--pipeline"], tmp_path, 3000, group=True)
+
+
+def test_a_run_folder_that_can_no_longer_be_written_stops_the_run_in_one_line(ppo, tmp_path, monkeypatch, capsys):
+    # the event file's disk fills after the first checkpoint: TensorBoard's writer raises ENOSPC
+    args = short_args(ppo, tmp_path, "--checkpoint-frequency", "500", "--pipeline", "--save-model")
+    real_add_scalar = SummaryWriter.add_scalar
+
+    def add_scalar(self, tag, *rest, **kwargs):
+        if glob.glob(os.path.join(str(tmp_path), "*", "checkpoint.pt")) and tag == "losses/value_loss":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_add_scalar(self, tag, *rest, **kwargs)
+
+    monkeypatch.setattr(SummaryWriter, "add_scalar", add_scalar)
+    summary = ppo.main(args)
+    checkpoint = os.path.join(summary["run_dir"], "checkpoint.pt")
+    assert summary["failure"] == (f"cannot write the run folder at step {summary['global_step']} (No space left on "
+                                  f"device); the last checkpoint, {checkpoint}, is kept")
+    assert capsys.readouterr().err.strip().splitlines()[-1] == summary["failure"]
+    # the checkpoint after the first update, the only one written before the second update's log failed
+    kept = read_checkpoint(summary["run_dir"], "ppo.py")[0]
+    assert kept["updates"] == 1 and 500 <= kept["global_step"] < summary["global_step"]
+    assert not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
+    assert_gone(descendants(os.getpid()))  # the collector stopped
+
+
+@pytest.mark.slow
+def test_an_event_file_that_cannot_grow_stops_the_run_in_one_line(tmp_path):
+    # files held under 40 KB: TensorBoard's writer thread fails on the event file after about 20k
+    # steps; the loop gets the error at its next log and ends in one line, with no thread's traceback
+    process = subprocess.run([sys.executable, os.path.join(ROOT, "cleanrl_style", "ppo.py"), "cartpole", "--runs-dir",
+                              str(tmp_path), "--total-timesteps", "300000", "--checkpoint-frequency", "0"],
+                             capture_output=True, text=True, timeout=300, preexec_fn=file_size_limit(40_000))
+    assert process.returncode == 1 and "Traceback" not in process.stderr, process.stderr
+    line = process.stderr.strip().splitlines()[-1]
+    assert re.fullmatch(r"cannot write the run folder at step \d+ \(File too large\); no checkpoint was written", line)
+    (run_dir,) = glob.glob(os.path.join(str(tmp_path), "*"))
+    assert not os.path.exists(os.path.join(run_dir, "completed.json"))
+
+
+def test_a_model_that_cannot_be_written_fails_the_run_in_one_line(ppo, tmp_path, monkeypatch):
+    def full(*arguments, **kwargs):
+        raise OSError(errno.EDQUOT, os.strerror(errno.EDQUOT))
+
+    monkeypatch.setattr(training, "save_model", full)
+    summary = ppo.main(short_args(ppo, tmp_path, "--save-model", "--eval-episodes", "1"))
+    assert summary["failure"] == (f"cannot write the run folder at step {summary['global_step']} (Disk quota "
+                                  f"exceeded); the last checkpoint, {summary['checkpoint']}, is kept")
+    assert summary["eval_returns"] is None and not os.path.exists(os.path.join(summary["run_dir"], "completed.json"))
+
+
+@pytest.mark.slow
 def test_a_killed_collector_stops_the_learner_with_one_line(tmp_path):
     assert_a_killed_worker_stops_the_run("ppo", ["cartpole"], tmp_path, "collector")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("vector_mode, workers", [("sync", 1), ("async", 3)])
 def test_a_killed_learner_takes_its_collector_with_it(tmp_path, vector_mode, workers):
     # the collector, and with async its two env processes
@@ -494,6 +665,7 @@ def test_cartpole_bars_lie_below_every_measured_seed():
     assert_bars_below_every_measured_seed("ppo:cartpole", CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
 
 
+@pytest.mark.slow
 def test_cartpole_learns(ppo, tmp_path, learning_seed):
     summary = ppo.main(*ppo.cli(["cartpole", "--seed", str(learning_seed), "--total-timesteps", "100000",
                                 "--runs-dir", str(tmp_path)]))

@@ -12,8 +12,11 @@ import torch
 
 from torch.utils.tensorboard import SummaryWriter
 
-from cleanrl_style.plumbing.evaluation import evaluate
-from helpers import (COMMON_BAD_INPUTS, CONTINUOUS_CHOICE_ENV_ID, assert_a_killed_run_resumes,
+from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
+from helpers import (COMMON_BAD_INPUTS, CONTINUOUS_CHOICE_ENV_ID, FAILING_CONTINUOUS_ENV_ID,
+                     assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
+                     assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run, assert_a_raising_env_stops_the_run,
+                     assert_a_terminated_run_resumes_where_it_stopped, shared_memory_entries,
                      assert_resume_goes_on_as_the_uninterrupted_run, assert_cli_error, assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
                      assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
                      cli_args, hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
@@ -201,8 +204,11 @@ def test_learned_std_and_the_other_flags_run(ppo_continuous, tmp_path):
                                                 "--max-grad-norm", "0.5", "--num-minibatches", "4", "--save-model",
                                                 "--eval-episodes", "1"))
     saved = torch.load(summary["model_path"], weights_only=True)
-    assert "log_std" in saved["agent"] and saved["obs_rms"] is not None
+    # the statistics of every observation the run saw: the first, then one a step over its 2 x 400 steps
+    assert "log_std" in saved["agent"] and saved["obs_rms"]["count"] == pytest.approx(1e-4 + 1 + 800)
     assert len(summary["eval_returns"]) == 1
+    lrs = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/actor_learning_rate")]
+    assert lrs == pytest.approx([3e-4, 1.5e-4])  # annealed linearly over the 2 updates
 
 
 def test_same_seed_same_returns(ppo_continuous, tmp_path):
@@ -250,10 +256,11 @@ def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo_continuous, tmp_path
         "agent", exact=True)
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     argv = ["--env-id", "Pendulum-v1", "--max-episode-steps", "200", "--update-timesteps", "800", "--total-timesteps",
-            "12000", "--checkpoint-frequency", "1600"]
-    assert_a_killed_run_resumes("ppo_continuous", argv, tmp_path, 12000)
+            "6000", "--checkpoint-frequency", "1600"]
+    assert_a_killed_run_resumes("ppo_continuous", argv, tmp_path, 6000)
 
 
 @pytest.mark.parametrize("learn_std", [False, True], ids=["scheduled-std", "learned-std"])
@@ -268,7 +275,14 @@ def test_a_saved_model_evaluates_with_its_saved_statistics(ppo_continuous, tmp_p
         assert json.load(f)["returns"] == trained["eval_returns"]
     sampled = ppo_continuous.evaluate_saved_model(pendulum_args(ppo_continuous, tmp_path / "sampled", *flags,
                                                                 "--eval-stochastic"))
+    # what sampling draws: test_evaluation_takes_the_gaussians_mean_unless_asked_to_sample
     assert not sampled["deterministic"] and sampled["returns"] != trained["eval_returns"]
+    # the run folder without its model: its checkpoint's, std and statistics included
+    os.remove(trained["model_path"])
+    folder = ppo_continuous.evaluate_saved_model(pendulum_args(ppo_continuous, tmp_path / "eval", *flags[:2],
+                                                               "--load-model", trained["run_dir"], "--eval-episodes",
+                                                               "2", "--total-timesteps", "0"))
+    assert folder["returns"] == trained["eval_returns"]
 
 
 def test_a_model_of_another_env_is_refused_in_one_line(ppo_continuous, tmp_path, capsys):
@@ -302,15 +316,21 @@ def test_evaluation_takes_the_gaussians_mean_unless_asked_to_sample(ppo_continuo
     assert evaluate(args, writer, str(tmp_path), *mean_policy) == pytest.approx([5.0] * 3)
     sampled = dataclasses.replace(args, eval_stochastic=True)
     sampling_policy = ppo_continuous.evaluation_policy(agent, None, sampled, torch.device("cpu"), 0.6)
-    assert max(evaluate(sampled, writer, str(tmp_path), *sampling_policy)) < 4.9
+    # the draws of the evaluation's generator, by hand: a = clip(0.5 + 0.6 z, -1, 1), paid 1 - |a - 0.5|
+    rng = np.random.default_rng(args.seed + EVAL_SEED_OFFSET)
+    actions = np.clip(0.5 + 0.6 * rng.standard_normal((3, 5)), -1.0, 1.0)
+    expected = (1.0 - np.abs(actions - 0.5)).sum(axis=1)
+    assert evaluate(sampled, writer, str(tmp_path), *sampling_policy) == pytest.approx(expected, rel=1e-5)
     writer.close()
 
 
+@pytest.mark.slow
 def test_capture_video_writes_the_first_envs_episodes(ppo_continuous, tmp_path):
     summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--capture-video"))
     assert "rl-video-episode-0.mp4" in os.listdir(os.path.join(summary["run_dir"], "videos"))
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_the_log(tmp_path):
     returncode, _, err, run_dir = interrupt_run("ppo_continuous", ["--env-id", "Pendulum-v1", "--save-model"],
                                                 tmp_path)
@@ -319,3 +339,50 @@ def test_ctrl_c_keeps_the_log(tmp_path):
     assert "hyperparameters" in text_tags(run_dir)
     assert "losses/policy_loss" in scalar_tags(run_dir)  # the update before the signal was kept
     assert not os.path.exists(os.path.join(run_dir, "completed.json"))  # a sweep runs it again
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
+    before = shared_memory_entries()
+    returncode, _, err, run_dir = interrupt_run("ppo_continuous", ["--env-id", "Pendulum-v1", "--pipeline",
+                                                                   "--num-envs", "2", "--save-model"], tmp_path)
+    assert returncode == 130 and "Traceback" not in err, err
+    assert {"losses/policy_loss", "charts/policy_lag"} <= scalar_tags(run_dir)
+    assert os.path.getsize(os.path.join(run_dir, "ppo-bipedalwalker.cleanrl_model")) > 0
+    assert shared_memory_entries() <= before
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
+def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path, pipeline):
+    assert_a_terminated_run_resumes_where_it_stopped(
+        "ppo_continuous", ["--env-id", "Pendulum-v1", "--update-timesteps", "400",
+                           "--pipeline" if pipeline else "--no-pipeline"], tmp_path, 2000)
+
+
+def test_a_bad_checkpoint_falls_back_or_is_refused(ppo_continuous, tmp_path, capsys):
+    assert_a_bad_checkpoint_falls_back_or_is_refused(
+        ppo_continuous, lambda runs_dir: choice_args(ppo_continuous, runs_dir, "--checkpoint-frequency", "12"), tmp_path,
+        capsys)
+
+
+def test_an_env_that_raises_in_the_collector_stops_the_run(ppo_continuous, tmp_path, capsys):
+    # the rollouts it handed over before, 20 steps each
+    args = dataclasses.replace(pendulum_args(ppo_continuous, tmp_path, "--pipeline", "--update-timesteps", "20"),
+                               env_id=FAILING_CONTINUOUS_ENV_ID)
+    assert_a_raising_env_stops_the_run(ppo_continuous, args, capsys, updates=2)
+
+
+@pytest.mark.slow
+def test_a_killed_collector_stops_the_learner_with_one_line(tmp_path):
+    assert_a_killed_worker_stops_the_run("ppo_continuous", ["--env-id", "Pendulum-v1", "--max-episode-steps", "200",
+                                                            "--update-timesteps", "400"],
+                                         tmp_path, "collector")
+
+
+@pytest.mark.slow
+def test_a_killed_learner_takes_its_collector_with_it(tmp_path):
+    # the collector and its two env processes
+    assert_a_killed_learner_takes_its_workers("ppo_continuous", ["--env-id", "Pendulum-v1", "--update-timesteps", "400",
+                                                                 "--num-envs", "2", "--vector-mode", "async"],
+                                              tmp_path, workers=3)

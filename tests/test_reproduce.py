@@ -18,7 +18,8 @@ import pytest
 import common
 import plot
 import reproduce
-from helpers import (ROOT, assert_curves_continue, assert_gone, default_sigint, descendants, processes, kill_after_first_checkpoint,
+from cleanrl_style.plumbing.checkpoints import read_checkpoint
+from helpers import (ROOT, assert_curves_continue, command_line, assert_gone, default_sigint, descendants, processes, kill_after_first_checkpoint,
                      listening_addresses, write_returns)
 
 TINY = ["ddqn:cartpole", "ddqn:cartpole-buffer-500"]
@@ -72,6 +73,7 @@ def test_bad_sweeps_are_refused_before_any_run(tmp_path, changes, message):
     assert not os.path.exists(tmp_path / "runs")
 
 
+@pytest.mark.slow
 def test_the_command_line_refuses_an_unknown_preset_in_one_line(tmp_path):
     result = subprocess.run(
         [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "--presets", "ppo:lunarlander-k-99",
@@ -92,6 +94,7 @@ BAD_FOLDERS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("program, argv, message", BAD_FOLDERS, ids=[f"{p} {' '.join(a)}" for p, a, _ in BAD_FOLDERS])
 def test_the_benchmarks_refuse_bad_folders_in_one_line(tmp_path, program, argv, message):
     result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", program), *argv], capture_output=True,
@@ -119,6 +122,7 @@ def check_sweep_outputs(config, tmp_path):
         ("cartpole", "2", "300", "2"), ("cartpole-buffer-500", "2", "300", "2")]
 
 
+@pytest.mark.slow
 def test_a_local_sweep_runs_resumes_and_plots(tmp_path):
     config = tiny_config(tmp_path)
     outcome = reproduce.sweep(config, reproduce.plan(config))
@@ -139,6 +143,7 @@ def test_a_local_sweep_runs_resumes_and_plots(tmp_path):
     assert not outcome["ran"] and len(outcome["skipped"]) == 4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_a_killed_run_is_resumed_from_its_checkpoint(tmp_path, backend):
     config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1, backend=backend,
@@ -156,6 +161,7 @@ def test_a_killed_run_is_resumed_from_its_checkpoint(tmp_path, backend):
         assert f"resuming {run_dir if backend == 'local' else ''}" in f.read()
 
 
+@pytest.mark.slow
 def test_a_local_ray_instance_listens_on_loopback_only(tmp_path):
     backend = reproduce.RayBackend(tiny_config(tmp_path, backend="ray"))
     try:
@@ -165,6 +171,7 @@ def test_a_local_ray_instance_listens_on_loopback_only(tmp_path):
     assert addresses and addresses <= {"127.0.0.1", "0" * 24 + "01000000"}, addresses  # IPv4's and IPv6's loopback
 
 
+@pytest.mark.slow
 def test_a_ray_sweep_runs_the_same_jobs_and_returns_their_files(tmp_path):
     config = tiny_config(tmp_path, backend="ray")
     outcome = reproduce.sweep(config, reproduce.plan(config))
@@ -172,6 +179,7 @@ def test_a_ray_sweep_runs_the_same_jobs_and_returns_their_files(tmp_path):
     check_sweep_outputs(config, tmp_path)
 
 
+@pytest.mark.slow
 def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
     scripts = tmp_path / "scripts"
     scripts.mkdir()
@@ -303,6 +311,7 @@ def test_the_table_gives_iqm_intervals_the_chance_to_beat_the_best_and_evaluatio
     assert "| 301.0 +/- 141.4 (5 seeds) |" in best_row and "| not evaluated |" in variation_row
 
 
+@pytest.mark.slow
 def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_path):
     runs_root = tmp_path / "runs"
     command = [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "--sweep", "long", "--presets",
@@ -326,6 +335,37 @@ def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_
     assert "interrupted at step" in (job_dir / reproduce.LOG_FILE).read_text()
 
 
+@pytest.mark.slow
+def test_a_terminated_sweep_checkpoints_its_runs_exits_143_and_the_next_one_resumes_them(tmp_path):
+    runs_root = tmp_path / "runs"
+
+    def command(total: str) -> list[str]:
+        return sweep_command(runs_root, "--sweep", "term", "--presets", "ddqn:cartpole", "--seeds", "1",
+                             f"--extra=--total-timesteps {total} --checkpoint-frequency 1000000000")
+
+    sweep = subprocess.Popen(command("100000000"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
+    job_dir = runs_root / "term" / "ddqn" / "cartpole" / "seed-1"
+    log = job_dir / reproduce.LOG_FILE
+    for _ in range(600):
+        if log.exists() and "step " in log.read_text():
+            break
+        time.sleep(0.1)
+    runs = {pid for pid in descendants(sweep.pid) if "ddqn.py" in command_line(pid)}
+    sweep.send_signal(signal.SIGTERM)  # the sweep alone, as a scheduler's scancel or kubectl delete would
+    _, err = sweep.communicate(timeout=reproduce.TERM_WAIT_SECONDS + 60)
+    assert sweep.returncode == 143, err
+    assert "terminated (SIGTERM): 1 running runs write their checkpoints (up to 120 s); they and 0 queued runs go on" in err
+    assert_gone(runs)
+    (run,) = [p for p in job_dir.iterdir() if p.is_dir()]
+    stopped = re.search(r"terminated \(SIGTERM\) at step (\d+)", log.read_text())
+    assert stopped and read_checkpoint(str(run), "ddqn.py")[0]["global_step"] == int(stopped.group(1))
+    again = subprocess.run(command(str(int(stopped.group(1)) + 300)), capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and outcome_counts(again.stdout)["ran"] == 1, again.stderr
+    with open(run / "completed.json") as f:
+        assert json.load(f)["resumed_at_step"] == int(stopped.group(1))
+
+
 def test_the_time_left_comes_from_the_preset_then_the_script_then_any_run(tmp_path):
     jobs = reproduce.plan(tiny_config(tmp_path, presets=["ddqn:cartpole", "ppo:lunarlander", "ppo:cartpole"], seeds=1))
     display = reproduce.Display(3, 0, 2, {"ddqn:cartpole": [10.0], "ppo:lunarlander": [300.0, 340.0]})
@@ -346,14 +386,6 @@ def sweep_command(runs_root, *flags) -> list[str]:
     return [sys.executable, os.path.join(ROOT, "benchmarks", "reproduce.py"), "--runs-root", str(runs_root), *flags]
 
 
-def command_line(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline") as f:
-            return f.read()
-    except OSError:  # ended meanwhile
-        return ""
-
-
 def wait_for_runs(sweep: subprocess.Popen, count: int, timeout: float = 120) -> set[int]:
     """The pids of the `count` runs a sweep has started (the scripts' processes, on the local backend
     from cleanrl_style/, on Ray from a task's scratch folder), once all are alive."""
@@ -369,8 +401,9 @@ def wait_for_runs(sweep: subprocess.Popen, count: int, timeout: float = 120) -> 
 
 # Ray ends a dead driver's tasks once its raylet notices (about 3 s here); its two agent processes
 # find the raylet gone and exit about a minute later, and the test ends them sooner
-@pytest.mark.parametrize("backend, within", [("local", 2.0), ("ray", 10.0)])
-def test_a_killed_sweep_takes_its_runs_with_it(tmp_path, backend, within):
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_a_killed_sweep_takes_its_runs_with_it(tmp_path, backend):
     long_runs = "--extra=--total-timesteps 100000000"
     sweep = subprocess.Popen(sweep_command(tmp_path, "--sweep", "killed", "--presets", "ddqn:cartpole", "ppo:cartpole",
                                            "--seeds", "1", "--workers", "2", "--backend", backend, long_runs),
@@ -381,9 +414,9 @@ def test_a_killed_sweep_takes_its_runs_with_it(tmp_path, backend, within):
         everything = descendants(sweep.pid)  # with Ray: the local instance's processes too
         sweep.kill()  # SIGKILL: no handler runs, as after an out-of-memory kill
         sweep.wait()
-        assert_gone(runs, within=within)
+        assert_gone(runs)
         agents = {pid for pid in everything if re.search(r"ray::(DashboardAgent|RuntimeEnvAgent)", command_line(pid))}
-        assert_gone(everything - agents, within=within)
+        assert_gone(everything - agents)
     finally:  # whatever failed, nothing of the sweep is left running
         for pid in (everything | descendants(sweep.pid) | {sweep.pid}) & set(processes()):
             os.kill(pid, signal.SIGKILL)
@@ -396,6 +429,7 @@ def outcome_counts(stdout: str) -> dict[str, int]:
     return {name: int(number) for number, name in re.findall(r"(\d+) (ran|skipped|running elsewhere|failed)", line)}
 
 
+@pytest.mark.slow
 def test_two_sweeps_of_one_name_run_each_run_once(tmp_path):
     command = sweep_command(tmp_path, "--sweep", "twice", "--presets", *TINY, "--seeds", "2", "--workers", "1",
                             "--extra=--total-timesteps 3000")
@@ -417,6 +451,7 @@ def test_two_sweeps_of_one_name_run_each_run_once(tmp_path):
         assert open(os.path.join(job_dir, reproduce.LOG_FILE)).read().count("run folder: ") == 1
 
 
+@pytest.mark.slow
 def test_a_lock_left_by_a_dead_sweep_is_taken_over(tmp_path):
     config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1,
                          extra="--total-timesteps 6000 --checkpoint-frequency 1000")
@@ -448,6 +483,7 @@ def test_a_job_whose_lock_is_held_is_running_elsewhere(tmp_path):
         holder.wait()
 
 
+@pytest.mark.slow
 def test_screenshots_need_a_browser_and_a_finished_sweep(tmp_path):
     for argv, message in [(["--browser", "no-such-browser"], "no 'no-such-browser' on the PATH"),
                           (["--browser", "sh", "--sweep", "none", "--runs-root", str(tmp_path)], "no finished runs of none")]:

@@ -31,6 +31,7 @@ def session_groups(query, expected: int, timeout: float = 60) -> list[dict]:
         time.sleep(0.5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(RUNS))
 def test_tensorboard_serves_the_scalars_the_table_and_the_hparams(request, tmp_path, name):
     script = request.getfixturevalue(name)

@@ -4,9 +4,12 @@ Its timings are benchmark output, never test assertions."""
 import csv
 import os
 
+import pytest
+
 import throughput
 
 
+@pytest.mark.slow
 def test_quick_mode_writes_the_table_the_csv_and_the_plot(tmp_path):
     output = str(tmp_path / "throughput")
     rows = throughput.main(throughput.Config(quick=True, vector_modes=["sync", "native"], output=output))

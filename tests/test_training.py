@@ -2,9 +2,11 @@
 checkpoints and their cadence, the stops that end its loop, its end (the saved model, the
 summary, completed.json) and what the process prints and exits with."""
 
+import errno
 import json
 import os
 import random
+import signal
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,8 +104,9 @@ def test_a_run_counting_episodes_names_the_episode_where_it_stops(tmp_path, caps
 
 def test_a_finished_run_saves_its_model_and_marks_its_folder(tmp_path):
     run = start(tmp_path, save_model=True)
+    run.model = lambda: dict(hidden_size=8, agent={"w": torch.ones(2)})
     run.episodes.record(3.0, 2, 40, 0.0)
-    path = run.end_training(100, hidden_size=8, agent={"w": torch.ones(2)})
+    path = run.end_training(100)
     summary = run.finish(None, {"agent": "the network"}, updates=5)
     assert path == os.path.join(run.dir, "toy.cleanrl_model") and read_file(path)["hidden_size"] == 8
     assert summary["objects"] == {"agent": "the network"} and summary["updates"] == 5
@@ -115,16 +118,17 @@ def test_a_finished_run_saves_its_model_and_marks_its_folder(tmp_path):
 def test_a_diverged_run_saves_no_model_and_is_not_marked_finished(tmp_path):
     run = start(tmp_path, save_model=True, eval_episodes=3)
     run.stop(Diverged("diverged at step 5"), 5)
-    path = run.end_training(5, agent={})
+    path = run.end_training(5)
     assert run.evaluate(lambda obs, rng: 0, "greedy") is None  # a stopped run is not evaluated
     summary = run.finish(None, {})
     assert not os.path.exists(path) and not os.path.exists(os.path.join(run.dir, "completed.json"))
     assert summary["failure"] == "diverged at step 5" and summary["model_path"] == path
 
 
-@pytest.mark.parametrize("summary, status", [({"interrupted": False, "failure": None}, 0),
-                                             ({"interrupted": True, "failure": None}, 130),
-                                             ({"interrupted": False, "failure": "it broke"}, 1)])
+@pytest.mark.parametrize("summary, status", [({"interrupted": False, "terminated": False, "failure": None}, 0),
+                                             ({"interrupted": True, "terminated": False, "failure": None}, 130),
+                                             ({"interrupted": False, "terminated": True, "failure": None}, 143),
+                                             ({"interrupted": False, "terminated": False, "failure": "it broke"}, 1)])
 def test_the_process_prints_its_run_and_exits_with_its_status(capsys, summary, status):
     summary = {"run_dir": "runs/R", "episodes": 3, "global_step": 40, "sps": 9, "mean_recent_return": 1.0,
                "best_recent_return": 2.0, "best_recent_return_episode": 2, "best_recent_return_step": 30, **summary}
@@ -133,3 +137,82 @@ def test_the_process_prints_its_run_and_exits_with_its_status(capsys, summary, s
     assert out.startswith("run folder: runs/R\n") and "view it with: tensorboard --logdir runs" in out
     assert training.report({"run_dir": "runs/E", "returns": [1.0]}) == 0
     assert capsys.readouterr().out == f"returns written to {os.path.join('runs/E', 'eval.json')}\n"
+
+
+def test_sigterm_makes_the_next_checkpoint_due_and_that_checkpoint_ends_the_loop(tmp_path, capsys):
+    before = signal.getsignal(signal.SIGTERM)
+    run = start(tmp_path, checkpoint_frequency=0)  # no checkpoints otherwise
+    assert not run.checkpoint_due(0, 50, at_end=False)
+    os.kill(os.getpid(), signal.SIGTERM)  # handled: the test process goes on
+    assert run.terminating and run.checkpoint_due(0, 1, at_end=False)
+    run.model = lambda: dict(hidden_size=4, agent={"w": torch.zeros(2)})
+    with pytest.raises(training.Terminated):
+        run.checkpoint(37, updates=3)
+    assert read_checkpoint(run.dir, "toy.py")[0]["global_step"] == 37
+    run.stop(training.Terminated(), 37)
+    assert capsys.readouterr().err.strip() == (f"terminated (SIGTERM) at step 37; the checkpoint is {run.checkpoint_path}; "
+                                               f"resume with: python cleanrl_style/toy.py --resume {run.dir}")
+    run.end_training(37)
+    assert signal.getsignal(signal.SIGTERM) == before  # the run's handler goes with the run
+    summary = run.finish(None, {})
+    assert summary["terminated"] and not os.path.exists(os.path.join(run.dir, "completed.json"))
+
+
+def test_a_second_sigterm_during_the_checkpoint_leaves_it_whole(tmp_path, monkeypatch):
+    run = start(tmp_path, checkpoint_frequency=10)
+    write = training.write_checkpoint
+
+    def signalled_write(run_dir, state):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return write(run_dir, state)
+
+    os.kill(os.getpid(), signal.SIGTERM)
+    monkeypatch.setattr(training, "write_checkpoint", signalled_write)
+    with pytest.raises(training.Terminated):
+        run.checkpoint(12, network=nn.Linear(2, 1).state_dict())
+    state, used = read_checkpoint(run.dir, "toy.py")
+    assert state["global_step"] == 12 and used == run.checkpoint_path and run.checkpoint_seconds
+    run.end_training(12)
+    run.writer.close()
+
+
+def test_a_checkpoint_that_cannot_be_written_names_the_one_kept(tmp_path, monkeypatch):
+    run = start(tmp_path, checkpoint_frequency=10)
+
+    def full_disk(run_dir, state):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(training, "write_checkpoint", full_disk)
+    with pytest.raises(training.WriteFailed, match=r"^cannot write a checkpoint at step 10 \(No space left on device\); "
+                                                   r"no checkpoint was written$"):
+        run.checkpoint(10)
+    monkeypatch.undo()
+    run.checkpoint(20)
+    monkeypatch.setattr(training, "write_checkpoint", full_disk)
+    with pytest.raises(training.WriteFailed) as failed:
+        run.checkpoint(30)
+    assert str(failed.value).endswith(f"; the last checkpoint, {run.checkpoint_path}, is kept")
+    assert read_checkpoint(run.dir, "toy.py")[0]["global_step"] == 20
+    run.writer.close()
+
+
+def test_an_unwritable_run_folder_is_a_failure_and_any_other_os_error_is_raised(tmp_path, capsys, monkeypatch):
+    run = start(tmp_path, save_model=True)
+    run.stop(OSError(errno.EDQUOT, os.strerror(errno.EDQUOT)), 8)
+    assert run.failure == "cannot write the run folder at step 8 (Disk quota exceeded); no checkpoint was written"
+    assert capsys.readouterr().err.strip() == run.failure
+    other = start(tmp_path / "other")
+    with pytest.raises(FileNotFoundError):
+        other.stop(FileNotFoundError(errno.ENOENT, "No such file or directory"), 8)
+    other.writer.close()
+
+    def failing_save(*args, **kwargs):
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    again = start(tmp_path / "again", save_model=True)
+    monkeypatch.setattr(training, "save_model", failing_save)
+    again.end_training(9)  # the model cannot be written: one line, no traceback
+    assert again.failure.startswith("cannot write the run folder at step 9 (Input/output error)")
+    assert again.finish(None, {})["failure"] == again.failure
+    assert not os.path.exists(os.path.join(again.dir, "completed.json"))
+    run.writer.close()

@@ -1,12 +1,16 @@
 """Checkpoints and saved models. Both are read with `torch.load(weights_only=True)`, so a file
-never runs code: they hold tensors and plain values only, random streams included. A checkpoint
-is written atomically, and the one before it is kept for one that a crash leaves unreadable; a
-resumed run may change its budgets and outputs, nothing else. A run that diverges stops naming
-its last good checkpoint."""
+never runs code: they hold tensors and plain values only, random streams included. Both are
+written atomically (beside their path, then renamed over it), so a full disk or a kill mid-write
+leaves the file before intact; the checkpoint before the last is kept too, for one that a crash
+leaves unreadable. A resumed run may change its budgets and outputs, nothing else. A run that
+diverges stops naming its last good checkpoint. A checkpoint holds its run's model as well, so
+that an unfinished run can be evaluated."""
 
 from __future__ import annotations
 
 import dataclasses
+import glob
+import io
 import math
 import os
 import random
@@ -16,6 +20,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 from gymnasium.wrappers.utils import RunningMeanStd
+
+from cleanrl_style.plumbing.runfolder import MODEL_SUFFIX
 
 CHECKPOINT = "checkpoint.pt"
 # the flags a resumed run may change: its budgets, its outputs, its threads (those its Args have)
@@ -44,14 +50,30 @@ def read_file(path: str) -> dict:
         raise CheckpointError(f"{path} cannot be read ({(refusal or lines)[0]})") from None
 
 
-def write_checkpoint(run_dir: str, state: dict) -> str:
-    """`state` into run_dir/checkpoint.pt atomically (written beside it, then renamed over it); the
-    checkpoint before is kept as checkpoint.pt.previous, for one that a crash leaves unreadable."""
-    path = os.path.join(run_dir, CHECKPOINT)
-    torch.save(state, path + ".partial")
-    if os.path.exists(path):
+def write_file(path: str, state: dict, keep_previous: bool = False) -> None:
+    """`state` into `path` atomically: serialised first, written beside `path`, then renamed over it
+    (with `keep_previous`, the file there before becomes path.previous). A write that fails (a full
+    disk, a quota, a file-size limit, an I/O error) raises its OSError with the partial file removed
+    and the file before untouched."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)  # in memory: the disk's errors then come from `write`, as OSError
+    try:
+        with open(path + ".partial", "wb") as f:
+            f.write(buffer.getbuffer())
+    except OSError:
+        if os.path.exists(path + ".partial"):
+            os.remove(path + ".partial")
+        raise
+    if keep_previous and os.path.exists(path):
         os.replace(path, path + ".previous")
     os.replace(path + ".partial", path)
+
+
+def write_checkpoint(run_dir: str, state: dict) -> str:
+    """`state` into run_dir/checkpoint.pt atomically; the checkpoint before is kept as
+    checkpoint.pt.previous, for one that a crash leaves unreadable."""
+    path = os.path.join(run_dir, CHECKPOINT)
+    write_file(path, state, keep_previous=True)
     return path
 
 
@@ -121,18 +143,36 @@ def check_finite(losses: dict[str, float], network: nn.Module, global_step: int,
 # --- saved models ---------------------------------------------------------------------------------
 
 
-def save_model(path: str, script: str, env_id: str, **state) -> None:
+def model(script: str, env_id: str, **state) -> dict:
     """A trained network's weights and what it needs to act (`state`: tensors and plain values),
-    with the script and env that `read_model` checks."""
-    torch.save({"script": script, "env_id": env_id, **state}, path)
+    with the script and env that `read_model` checks: what --save-model writes, and a checkpoint holds."""
+    return {"script": script, "env_id": env_id, **state}
+
+
+def save_model(path: str, script: str, env_id: str, **state) -> None:
+    write_file(path, model(script, env_id, **state))
 
 
 def read_model(path: str, script: str, env_id: str, network_key: str) -> dict:
-    """The --load-model file `path`; CheckpointError where it is another script's (it has no
-    `network_key`) or another env's."""
-    saved = read_file(path)
+    """What --load-model names: a model that `script` saved, one of its checkpoints (an unfinished
+    run's too), or a run folder (its model, else its checkpoint); return the model. CheckpointError
+    where it is none of these, or of another env."""
+    if os.path.isdir(path):
+        models = sorted(glob.glob(os.path.join(glob.escape(path), "*" + MODEL_SUFFIX)))
+        if not models and not os.path.exists(os.path.join(path, CHECKPOINT)):
+            raise CheckpointError(f"--load-model {path}: the run folder has no saved model (*{MODEL_SUFFIX}) "
+                                  f"and no {CHECKPOINT}")
+        saved = read_file(models[-1]) if models else read_checkpoint(path, script)[0]
+    else:
+        saved = read_file(path)
+    if isinstance(saved, dict) and saved.get("script") == script and "args" in saved:  # a checkpoint
+        if "model" not in saved:
+            raise CheckpointError(f"--load-model {path}: a checkpoint written before checkpoints held their model "
+                                  "(resume its run to write one)")
+        saved = saved["model"]
     if not isinstance(saved, dict) or saved.get("script") != script or network_key not in saved:
-        raise CheckpointError(f"--load-model {path}: not a model saved by {script} --save-model")
+        raise CheckpointError(f"--load-model {path}: not a model saved by {script} --save-model, nor one of its "
+                              "checkpoints or run folders")
     if saved["env_id"] != env_id:
         raise CheckpointError(f"--load-model {path}: trained on {saved['env_id']}, not {env_id} "
                               f"(pass its preset or --env-id {saved['env_id']})")
@@ -162,7 +202,7 @@ def statistics_values(rms: RunningMeanStd | None, prefix: str = "") -> dict:
     without statistics."""
     if rms is None:
         return dict.fromkeys((prefix + "mean", prefix + "var", prefix + "count"))
-    return {prefix + "mean": rms.mean.copy(), prefix + "var": rms.var.copy(), prefix + "count": rms.count}
+    return {prefix + "mean": rms.mean.copy(), prefix + "var": rms.var.copy(), prefix + "count": float(rms.count)}
 
 
 def running_statistics(values: dict | None, prefix: str = "") -> RunningMeanStd | None:

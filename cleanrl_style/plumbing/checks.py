@@ -53,8 +53,11 @@ def require_not_negative(args, *names: str) -> None:
 
 
 def check_run_flags(args) -> None:
-    """The flags every script has beside its hyperparameters."""
+    """The flags every script has beside its hyperparameters; the budgets (total_timesteps and, where
+    the Args have it, total_episodes) only where the run trains (no --load-model)."""
     require_at_least_one(args, "num_envs", "torch_threads")
+    if not args.load_model:
+        require_at_least_one(args, *[name for name in ("total_timesteps", "total_episodes") if hasattr(args, name)])
     require_not_negative(args, "eval_episodes", "checkpoint_frequency")
     if not 0 <= args.seed < 2**31:
         raise ValueError(f"--seed must lie in [0, 2**31), got {args.seed}")

@@ -53,9 +53,14 @@ class EnvPoolVectorEnv:
 
 
 def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
-    """Close politely (a video's last episode is written), or, after an interrupt, terminate
-    async workers that may have died with it."""
+    """Close politely (a video's last episode is written), or, after a stop, end the async workers
+    at once, alive or dead: SIGKILL, since a worker forked by --pipeline's collector ignores SIGINT
+    and SIGTERM as the collector does, and one left to find its pipe closed would print a traceback."""
     try:
+        if vector_mode == "async" and interrupted:
+            for process in getattr(envs.unwrapped, "processes", []):
+                if process.is_alive():
+                    process.kill()
         envs.close(terminate=interrupted) if vector_mode == "async" else envs.close()
     except Exception:  # workers that died with the interrupt cannot be closed politely
         pass

@@ -1,6 +1,7 @@
 """TensorBoard and the terminal: a run's writer with CleanRL's hyperparameter table and
 TensorBoard's HParams, or, for a resumed run, its events up to the checkpoint; the HParams
-metrics at its end; the shares of wall time its phases take; and its progress line."""
+metrics at its end; the shares of wall time its phases take; and its progress line. A full disk
+under the event file ends the run in one line (no writer thread's traceback)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import glob
 import math
 import os
 import sys
+import threading
 import time
 
 import numpy as np
@@ -23,10 +25,29 @@ HPARAM_METRICS = {"hparams/final_return": "final return (last 100 episodes)",
                   "hparams/sps": "SPS", "hparams/seconds": "wall seconds"}
 
 
+def quiet_writer_thread() -> None:
+    """TensorBoard writes its event file from a thread of its own, and a write that fails there (a
+    full disk) ends the thread with a traceback; the training loop gets the same error at its next
+    log and tells it in one line (training.Training.stop), so the thread's traceback is left out."""
+    from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
+
+    previous = threading.excepthook
+    if getattr(previous, "quiet_writer_thread", False):
+        return
+
+    def hook(failed) -> None:
+        if not (isinstance(failed.thread, _AsyncWriterThread) and isinstance(failed.exc_value, OSError)):
+            previous(failed)
+
+    hook.quiet_writer_thread = True
+    threading.excepthook = hook
+
+
 def open_writer(run_dir: str, args, preset: str, restored: dict | None) -> SummaryWriter:
     """The run's TensorBoard writer. A new run starts with the hyperparameter table and the HParams
     of `args` and `preset`; a resumed one keeps its events up to the checkpoint `restored`, and is
     unfinished again (no completed.json) until its new end."""
+    quiet_writer_thread()
     old_events = sorted(glob.glob(os.path.join(glob.escape(run_dir), "events.out.tfevents.*"))) if restored else []
     writer = SummaryWriter(run_dir)
     if restored:
@@ -46,9 +67,10 @@ def hyperparameter_table(args) -> str:
 
 def keep_events_until(paths: list[str], writer: SummaryWriter, global_step: int, episodes: int) -> None:
     """Copy the events of the run's old TensorBoard files `paths` up to the checkpoint (its global
-    step, or its episode count for BY_EPISODE tags; no evaluation) into `writer`'s new file, then
-    delete the old files: the resumed curves go on with nothing logged twice. Events that two
-    files share (a resume cut short between the copy and the deletion) are copied once."""
+    step, or its episode count for BY_EPISODE tags; no evaluation and no HParams metrics, which the
+    resumed run logs at its own end) into `writer`'s new file, then delete the old files: the
+    resumed curves go on with nothing logged twice. Events that two files share (a resume cut
+    short between the copy and the deletion) are copied once."""
     from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
     from tensorboard.compat.proto.event_pb2 import Event
 
@@ -60,7 +82,8 @@ def keep_events_until(paths: list[str], writer: SummaryWriter, global_step: int,
                 continue  # the file's version record, which the new file has its own of
             tag = event.summary.value[0].tag
             limit = episodes if tag in BY_EPISODE else global_step
-            if event.step <= limit and not tag.startswith("eval/") and data not in seen:
+            ended = tag.startswith("eval/") or tag in HPARAM_METRICS  # what the run's end logged
+            if event.step <= limit and not ended and data not in seen:
                 seen.add(data)
                 writer.file_writer.add_event(event, walltime=event.wall_time)
     writer.flush()

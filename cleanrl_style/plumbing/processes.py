@@ -298,10 +298,11 @@ def die_with_parent(parent_pid: int) -> None:
 
 
 def run_worker(target, connection, control: Control, parent_pid: int, args: tuple) -> None:
-    """The second process's life around its target: it dies with the learner, leaves Ctrl-C to it,
-    reports an exception in one line, and says when it is done."""
+    """The second process's life around its target: it dies with the learner, leaves Ctrl-C and SIGTERM
+    to it, reports an exception in one line, and says when it is done."""
     die_with_parent(parent_pid)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for signum in (signal.SIGINT, signal.SIGTERM):  # the learner's to handle, for both (and the envs forked here)
+        signal.signal(signum, signal.SIG_IGN)
     try:
         target(connection, control, *args)
     except (EOFError, OSError):  # the learner is gone

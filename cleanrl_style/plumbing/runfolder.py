@@ -14,7 +14,7 @@ import numpy as np
 RETURN_TAG = "charts/episodic_return"
 COMPLETED = "completed.json"  # written last, by a run that finished: a sweep skips its folder
 EVAL_FILE = "eval.json"  # --load-model's returns
-MODEL_SUFFIX = ".cleanrl_model"
+MODEL_SUFFIX = ".cleanrl_model"  # --save-model's file
 
 
 def new_run_dir(args, suffix: str = "") -> str:

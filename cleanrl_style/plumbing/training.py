@@ -1,22 +1,26 @@
 """A training run's set-up and teardown around a script's loop: its run folder and TensorBoard
 writer (new, or a checkpoint's run resumed with its curves trimmed to the checkpoint), the seeds,
 torch's threads and device, its finished episodes and progress line, the checkpoints it writes,
-the stops that end its loop early (Ctrl-C, a failed collector, divergence), and its end: the
-last SPS, the saved model, the evaluation, the summary, the HParams metrics and completed.json."""
+the stops that end its loop early (Ctrl-C, SIGTERM, a failed collector, divergence, a run folder
+that can no longer be written), and its end: the last SPS, the saved model, the evaluation, the
+summary, the HParams metrics and completed.json."""
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 import random
+import signal
 import sys
+import threading
 import time
 
 import numpy as np
 import torch
 import torch.nn as nn
 
-from cleanrl_style.plumbing.checkpoints import (Diverged, check_finite, read_checkpoint, restore_random_streams,
+from cleanrl_style.plumbing.checkpoints import (Diverged, check_finite, model, read_checkpoint, restore_random_streams,
                                                 resumed_args, save_model, write_checkpoint)
 from cleanrl_style.plumbing.episodes import Episodes
 from cleanrl_style.plumbing.evaluation import evaluate
@@ -24,8 +28,24 @@ from cleanrl_style.plumbing.logs import PhaseTimer, Progress, log_hparam_metrics
 from cleanrl_style.plumbing.processes import WorkerFailed
 from cleanrl_style.plumbing.runfolder import EVAL_FILE, mark_completed, model_path, new_run_dir, run_summary
 
-# what ends a training loop early, keeping what it logged: Ctrl-C, a failed collector, divergence
-STOPS = (KeyboardInterrupt, WorkerFailed, Diverged)
+# the errors of a file that cannot be written: a full disk, a quota, a file-size limit, an I/O
+# error, a folder made read-only or unwritable
+WRITE_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EROFS, errno.EACCES, errno.EPERM}
+
+
+class Terminated(Exception):
+    """SIGTERM (a scheduler's, before its SIGKILL): the loop stopped at its next safe point, its
+    checkpoint written."""
+
+
+class WriteFailed(RuntimeError):
+    """A checkpoint could not be written; the message names the step and the checkpoint kept."""
+
+
+# what ends a training loop early, keeping what it logged: Ctrl-C, SIGTERM, a failed collector,
+# divergence, a file of the run that cannot be written (OSError: TensorBoard's writer raises its
+# own; `Training.stop` lets any other OSError through)
+STOPS = (KeyboardInterrupt, Terminated, WorkerFailed, Diverged, WriteFailed, OSError)
 
 
 def seed_everything(args) -> torch.device:
@@ -45,7 +65,9 @@ def seed_everything(args) -> torch.device:
 class Training:
     """One run of the script named `script` with `args`, started from `preset`. A run with an
     episode budget (DDQN's total_episodes) counts episodes as well as steps: its progress shows
-    both and it logs charts/episodic_return_by_episode."""
+    both and it logs charts/episodic_return_by_episode. The script sets `model` to a function that
+    returns its model's state (save_model's keywords): --save-model writes it, and every checkpoint
+    holds it. SIGTERM makes the next `checkpoint_due` true, and the checkpoint then ends the loop."""
 
     def __init__(self, script: str, args, preset: str = ""):
         self.script, self.args = script, args
@@ -65,8 +87,17 @@ class Training:
             where = f", episode {len(self.episodes.returns)}" if self.counts_episodes else ""
             print(f"resuming {self.dir} at step {self.restored['global_step']}{where}", file=sys.stderr)
         self.checkpoint_seconds: list[float] = []  # the seconds of each checkpoint
-        self.interrupted, self.failure, self.diverged = False, None, False
+        self.interrupted, self.terminated, self.failure, self.diverged = False, False, None, False
         self.sps_logged_at = -1
+        self.model = dict
+        # SIGTERM only asks: a second one during the checkpoint changes nothing, and the processes
+        # this one forks (the collector, async envs) keep the handler and go on until they are told
+        self.terminating, self.sigterm = False, None
+        if threading.current_thread() is threading.main_thread():
+            self.sigterm = signal.signal(signal.SIGTERM, self.ask_to_terminate)
+
+    def ask_to_terminate(self, signum, frame) -> None:
+        self.terminating = True
 
     def restore(self, generators: dict[str, np.random.Generator], **modules) -> None:
         """From the checkpoint: each module's state (networks, optimizers: `q_network=q_network`
@@ -78,7 +109,7 @@ class Training:
     @property
     def stopped(self) -> bool:
         """Whether a stop ended the loop before its budget (the run is then not marked finished)."""
-        return self.interrupted or self.failure is not None
+        return self.interrupted or self.terminated or self.failure is not None
 
     def sps(self, global_step: int) -> int:
         return int(global_step / max(time.perf_counter() - self.start_time, 1e-9))
@@ -101,49 +132,86 @@ class Training:
 
     def checkpoint_due(self, step_before: int, global_step: int, at_end: bool) -> bool:
         """Whether the steps from `step_before` to `global_step` crossed a multiple of
-        --checkpoint-frequency, or the run is `at_end` (a checkpoint is written there too)."""
+        --checkpoint-frequency, or the run is `at_end` (a checkpoint is written there too), or
+        SIGTERM came (with --checkpoint-frequency 0 too)."""
         every = self.args.checkpoint_frequency
-        return bool(every) and (at_end or global_step // every > step_before // every)
+        return self.terminating or bool(every) and (at_end or global_step // every > step_before // every)
 
     def checkpoint(self, global_step: int, **state) -> None:
         """Write a checkpoint at `global_step`: the script, its flags, the counters, the finished
-        episodes and `state` (tensors and plain values: what the loop needs to go on)."""
+        episodes, the model and `state` (tensors and plain values: what the loop needs to go on).
+        Raise WriteFailed where it cannot be written, and Terminated once it is, after SIGTERM."""
         started = time.perf_counter()
-        self.checkpoint_path = write_checkpoint(self.dir, {
-            "script": self.script, "args": dataclasses.asdict(self.args), "global_step": global_step,
-            "seconds": started - self.start_time, "episodes": self.episodes.state(), **state})
+        try:
+            self.checkpoint_path = write_checkpoint(self.dir, {
+                "script": self.script, "args": dataclasses.asdict(self.args), "global_step": global_step,
+                "seconds": started - self.start_time, "episodes": self.episodes.state(),
+                "model": model(self.script, self.args.env_id, **self.model()), **state})
+        except OSError as error:
+            raise WriteFailed(f"cannot write a checkpoint at step {global_step} ({error.strerror}); "
+                              f"{self.kept()}") from None
         self.checkpoint_seconds.append(time.perf_counter() - started)
+        if self.terminating:
+            raise Terminated()
+
+    def kept(self) -> str:
+        """Which checkpoint a failed write leaves, in words."""
+        if self.checkpoint_path is None:
+            return "no checkpoint was written"
+        return f"the last checkpoint, {self.checkpoint_path}, is kept"
 
     def check_finite(self, losses: dict[str, float], network: nn.Module, global_step: int) -> None:
         """Raise Diverged, naming the last good checkpoint, where a loss or a weight is not finite."""
         check_finite(losses, network, global_step, self.checkpoint_path)
 
     def stop(self, error: BaseException, global_step: int) -> None:
-        """A stop (one of STOPS) ended the loop at `global_step`: say so in one line."""
+        """A stop (one of STOPS) ended the loop at `global_step`: say so in one line. An OSError
+        other than a file that cannot be written is no stop: it is raised again."""
         if isinstance(error, KeyboardInterrupt):
             self.interrupted = True
             where = f", episode {len(self.episodes.returns)}" if self.counts_episodes else ""
             print(f"\ninterrupted at step {global_step}{where}; closing the run", file=sys.stderr)
+        elif isinstance(error, Terminated):
+            self.terminated = True
+            print(f"\nterminated (SIGTERM) at step {global_step}; the checkpoint is {self.checkpoint_path}; "
+                  f"resume with: python cleanrl_style/{self.script} --resume {self.dir}", file=sys.stderr)
+        elif isinstance(error, OSError) and error.errno not in WRITE_ERRORS:
+            raise error
+        elif isinstance(error, (WriteFailed, OSError)):
+            self.write_failed(global_step, error)
         else:
             self.failure, self.diverged = str(error), isinstance(error, Diverged)
             print(f"\n{self.failure}; stopping the run at step {global_step}", file=sys.stderr)
 
-    def end_training(self, global_step: int, **model_state) -> str | None:
+    def write_failed(self, global_step: int, error: OSError | WriteFailed) -> None:
+        """A file of the run could not be written: a failure, told in one line that names the
+        checkpoint kept (the first such failure only: what follows it fails for the same reason)."""
+        if self.failure is None:
+            self.failure = str(error) if isinstance(error, WriteFailed) else (
+                f"cannot write the run folder at step {global_step} ({error.strerror}); {self.kept()}")
+            print(f"\n{self.failure}", file=sys.stderr)
+
+    def end_training(self, global_step: int) -> str | None:
         """After the loop, whatever ended it: the wall seconds, the last SPS, the progress line
-        closed, and with --save-model the model (`model_state`) saved unless it diverged (its
-        last checkpoint is the model then); return the model's path."""
+        closed, and with --save-model the model saved unless it diverged (its last checkpoint is the
+        model then); return the model's path. SIGTERM then ends the process at once, as by default."""
         self.global_step = global_step
         self.seconds = time.perf_counter() - self.start_time
         self.final_sps = int(global_step / max(self.seconds, 1e-9))
-        if self.sps_logged_at != global_step:  # once per step
-            self.writer.add_scalar("charts/SPS", self.final_sps, global_step)
         self.progress.update(global_step, self.episodes.recent_mean(empty=0.0), self.final_sps,
                              len(self.episodes.returns))
         self.progress.close()
         self.model_path = model_path(self.dir, self.args.exp_name) if self.args.save_model else None
-        if self.model_path and not self.diverged:
-            save_model(self.model_path, self.script, self.args.env_id, **model_state)
-        self.writer.flush()
+        try:
+            if self.sps_logged_at != global_step:  # once per step
+                self.writer.add_scalar("charts/SPS", self.final_sps, global_step)
+            if self.model_path and not self.diverged:
+                save_model(self.model_path, self.script, self.args.env_id, **self.model())
+            self.writer.flush()
+        except OSError as error:
+            self.write_failed(global_step, error)
+        if self.sigterm is not None:
+            signal.signal(signal.SIGTERM, self.sigterm)
         return self.model_path
 
     def evaluate(self, act, kind: str) -> list[float] | None:
@@ -157,20 +225,24 @@ class Training:
         for a run that was not stopped, written to completed.json; returned with `objects` (the
         trained networks, for tests and benchmarks)."""
         summary = run_summary(self.dir, self.episodes, self.global_step, self.final_sps, self.seconds, **fields,
-                              interrupted=self.interrupted, failure=self.failure, model_path=self.model_path,
-                              eval_returns=eval_returns, checkpoint=self.checkpoint_path,
+                              interrupted=self.interrupted, terminated=self.terminated, failure=self.failure,
+                              model_path=self.model_path, eval_returns=eval_returns, checkpoint=self.checkpoint_path,
                               checkpoint_seconds=self.checkpoint_seconds,
                               resumed_at_step=self.restored["global_step"] if self.restored else None)
-        log_hparam_metrics(self.writer, summary)
-        self.writer.close()
-        if not self.stopped:
-            mark_completed(self.dir, summary)
+        try:
+            log_hparam_metrics(self.writer, summary)
+            self.writer.close()
+            if not self.stopped:
+                mark_completed(self.dir, summary)
+        except OSError as error:
+            self.write_failed(self.global_step, error)
+            summary["failure"] = self.failure
         return {**summary, "objects": objects}
 
 
 def report(summary: dict) -> int:
     """Print what a run (or an evaluation of a saved model) left, and how to look at it; return the
-    exit status: 0 finished, 1 failed, 130 interrupted."""
+    exit status: 0 finished, 1 failed, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM)."""
     if "returns" in summary:
         print(f"returns written to {os.path.join(summary['run_dir'], EVAL_FILE)}")
         return 0
@@ -180,4 +252,4 @@ def report(summary: dict) -> int:
           f"{summary['best_recent_return']:.1f}, reached at episode {summary['best_recent_return_episode']} "
           f"(step {summary['best_recent_return_step']})")
     print(f"view it with: tensorboard --logdir {os.path.dirname(summary['run_dir'])}")
-    return 130 if summary["interrupted"] else 1 if summary["failure"] else 0
+    return 130 if summary["interrupted"] else 143 if summary["terminated"] else 1 if summary["failure"] else 0

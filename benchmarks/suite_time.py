@@ -1,0 +1,78 @@
+"""How long the test suite takes: the fast subset (`pytest -m "not slow"`, `make test-fast`) and,
+with --full, the whole suite (`make test`), each run once from a clean start in its own process.
+
+    python benchmarks/suite_time.py            # the fast subset
+    python benchmarks/suite_time.py --full     # ... and the whole suite (several minutes)
+
+Nothing else should run beside it: the figures are wall seconds on this machine. Writes
+<output>.json and <output>.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+import tyro
+
+from common import make_folder
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SUBSETS = {"fast subset": ["-m", "not slow"], "whole suite": []}
+
+
+@dataclass
+class Config:
+    full: bool = False
+    """time the whole suite as well as the fast subset"""
+    output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "suite_time")
+    """where to write the results (.json and .md are added)"""
+    paths: tuple[str, ...] = ()
+    """test files or folders to run, relative to the project (default: all of tests/)"""
+
+
+def time_pytest(flags: list[str]) -> dict:
+    """Run pytest with `flags` in a process of its own; its wall seconds and its counts."""
+    started = time.perf_counter()
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *flags], cwd=ROOT,
+                            capture_output=True, text=True)
+    seconds = time.perf_counter() - started
+    last = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else ""
+    counts = {name: int(number) for number, name in re.findall(r"(\d+) (passed|failed|deselected|skipped|errors?)", last)}
+    if result.returncode != 0:
+        failures = [line for line in result.stdout.splitlines() if line.startswith(("FAILED", "ERROR"))]
+        sys.exit("\n".join([f"suite_time.py: pytest {' '.join(flags)} failed (exit {result.returncode}): {last}",
+                             *failures]))
+    return {"seconds": round(seconds, 1), "passed": counts.get("passed", 0), "deselected": counts.get("deselected", 0)}
+
+
+def main(config: Config) -> None:
+    make_folder("suite_time.py", os.path.dirname(config.output) or ".", "--output")
+    rows = {}
+    for name, flags in SUBSETS.items():
+        if flags or config.full:
+            rows[name] = time_pytest([*flags, *config.paths])
+            print(f"{name}: {rows[name]['passed']} tests passed in {rows[name]['seconds']:.1f} s", flush=True)
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    with open(config.output + ".json", "w") as f:
+        json.dump({"machine": machine, "rows": rows}, f, indent=2)
+    command = " ".join(["python benchmarks/suite_time.py", *(["--full"] if config.full else []),
+                        *(["--paths", *config.paths] if config.paths else [])])
+    lines = ["# The test suite's wall time", "", f"`{command}` on {machine}, nothing else running; each in a "
+             "process of its own.", "",
+             "| what | command | tests | wall seconds |", "|-|-|-|-|"]
+    commands = {"fast subset": "`make test-fast` (`pytest -m \"not slow\"`)", "whole suite": "`make test` (`pytest`)"}
+    for name, row in rows.items():
+        lines.append(f"| {name} | {commands[name]} | {row['passed']} | {row['seconds']:.1f} |")
+    with open(config.output + ".md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

@@ -1,0 +1,22 @@
+"""benchmarks/suite_time.py on one test file: the subsets it runs, their counts, its files."""
+
+import json
+
+import pytest
+
+import suite_time
+
+
+@pytest.mark.slow
+def test_the_fast_subset_and_the_whole_suite_are_counted_and_written(tmp_path):
+    # test_checkpoints.py: one of its tests (a child process) is slow, the fast subset leaves it out
+    paths = ("tests/test_checkpoints.py",)
+    suite_time.main(suite_time.Config(full=True, output=str(tmp_path / "times"), paths=paths))
+    with open(tmp_path / "times.json") as f:
+        rows = json.load(f)["rows"]
+    fast, whole = rows["fast subset"], rows["whole suite"]
+    assert fast["passed"] > 0 and fast["deselected"] == 1 and whole["passed"] == fast["passed"] + 1
+    assert fast["seconds"] > 0 and whole["seconds"] > 0
+    table = (tmp_path / "times.md").read_text()
+    assert "`python benchmarks/suite_time.py --full --paths tests/test_checkpoints.py`" in table
+    assert f"| fast subset | `make test-fast` (`pytest -m \"not slow\"`) | {fast['passed']} |" in table
