@@ -1,7 +1,11 @@
 """Tests of cleanrl_style/plumbing/episodes.py: episodes counted over vector steps with gymnasium's
 autoreset steps left out, an episode budget, rollouts, the TensorBoard log and a checkpoint's state."""
 
+import os
+import signal
+
 import numpy as np
+import pytest
 from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing.episodes import Episodes, RunningEpisodes
@@ -75,3 +79,22 @@ def test_the_finished_episodes_restore_from_a_checkpoint_and_the_running_ones_ar
     assert again.recent_mean() == episodes.recent_mean() == np.mean(np.arange(50.0, 150.0))
     assert again.running_returns[0] == 0.0
     assert np.isnan(Episodes(1, writer, 0.0).recent_mean()) and Episodes(1, writer, 0.0).recent_mean(empty=0.0) == 0.0
+
+
+def test_a_ctrl_c_while_an_episode_is_logged_waits_until_it_is_counted_and_logged():
+    class InterruptingWriter:  # Ctrl-C arrives as the first scalar is written
+        def __init__(self):
+            self.tags = []
+
+        def add_scalar(self, tag, value, step):
+            if not self.tags:
+                os.kill(os.getpid(), signal.SIGINT)
+            self.tags.append(tag)
+
+    writer = InterruptingWriter()
+    episodes = Episodes(1, writer, start_time=0.0, by_episode=True)
+    with pytest.raises(KeyboardInterrupt):
+        episodes.record(1.5, 3, 3, 1.0)
+    assert episodes.returns == [1.5] and episodes.steps == [3]
+    assert writer.tags == ["charts/episodic_return", "charts/episodic_length", "charts/episodic_return_by_episode"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # nothing left held

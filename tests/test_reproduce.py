@@ -327,7 +327,13 @@ def test_an_interrupted_sweep_stops_its_runs_keeps_their_logs_and_exits_130(tmp_
             break  # the run prints progress lines once it is in its training loop
         time.sleep(0.1)
     sweep.send_signal(signal.SIGINT)
-    _, err = sweep.communicate(timeout=120)
+    try:  # past the sweep's own bounded wait for its runs
+        _, err = sweep.communicate(timeout=reproduce.TERM_WAIT_SECONDS + 60)
+    except subprocess.TimeoutExpired as timeout:
+        left = subprocess.run(["ps", "-o", "pid,ppid,stat,wchan:20,cmd", "-g", str(sweep.pid)], capture_output=True,
+                              text=True).stdout
+        sweep.kill()
+        pytest.fail(f"the sweep did not end: {timeout.stdout!r} {timeout.stderr!r}; its processes:\n{left}")
     assert sweep.returncode == 130
     assert "interrupted: 1 running and 0 queued runs will run when the sweep runs again" in err
     (run,) = [p for p in job_dir.iterdir() if p.is_dir()]

@@ -4,11 +4,36 @@ every finished episode, logged to TensorBoard as it ends."""
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from collections import deque
+from contextlib import contextmanager
 
 import numpy as np
 from torch.utils.tensorboard import SummaryWriter
+
+
+@contextmanager
+def signals_held():
+    """Ctrl-C and SIGTERM that arrive in the block take effect when it ends (in the main thread,
+    where Python runs its signal handlers; elsewhere nothing is held)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    arrived = []
+    handlers = {signum: signal.signal(signum, lambda signum, frame: arrived.append(signum))
+                for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        for signum in arrived:
+            if callable(handlers[signum]):
+                handlers[signum](signum, None)
+            elif handlers[signum] == signal.SIG_DFL:
+                signal.raise_signal(signum)
 
 
 class RunningEpisodes:
@@ -54,15 +79,17 @@ class Episodes(RunningEpisodes):
         self.recent: deque[float] = deque(maxlen=100)
 
     def record(self, ret: float, length: int, global_step: int, ended_at: float) -> None:
-        """One finished episode, ended at `ended_at` (a time.perf_counter() value)."""
-        self.returns.append(ret)
-        self.steps.append(global_step)
-        self.seconds.append(float(ended_at - self.start_time))
-        self.recent.append(ret)
-        self.writer.add_scalar("charts/episodic_return", ret, global_step)
-        self.writer.add_scalar("charts/episodic_length", length, global_step)
-        if self.by_episode:
-            self.writer.add_scalar("charts/episodic_return_by_episode", ret, len(self.returns))
+        """One finished episode, ended at `ended_at` (a time.perf_counter() value). A Ctrl-C or
+        SIGTERM waits until the episode is both counted and logged, so that the two always agree."""
+        with signals_held():
+            self.returns.append(ret)
+            self.steps.append(global_step)
+            self.seconds.append(float(ended_at - self.start_time))
+            self.recent.append(ret)
+            self.writer.add_scalar("charts/episodic_return", ret, global_step)
+            self.writer.add_scalar("charts/episodic_length", length, global_step)
+            if self.by_episode:
+                self.writer.add_scalar("charts/episodic_return_by_episode", ret, len(self.returns))
 
     def add_rollout(self, rewards: np.ndarray, real: np.ndarray, dones: np.ndarray, ended_at: np.ndarray,
                     global_step: int) -> int:
