@@ -156,8 +156,9 @@ def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, f
     return window_steps / durations.sum(), shares, cores_busy
 
 def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
-    """Milliseconds per gradient step: the script's (replay sampling, targets, loss, step) and a
-    bare forward + backward + Adam step of the same network on a fixed batch of the same size."""
+    """Milliseconds per gradient step: the script's on the CPU (replay sampling, targets, loss, step, in
+    numpy) and a bare torch forward + backward + Adam step of the same network on a fixed batch of
+    the same size."""
     script = script_module("ddqn")
     envs = make_vector_env(dataclasses.replace(args, num_envs=1, vector_mode="sync"), script.make_env,
                            tempfile.gettempdir())
@@ -170,17 +171,20 @@ def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
                rng.normal(size=(100, obs_dim)).astype(np.float32), rng.random(100) < 0.05)
     q_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
     target_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
+    learner = script.NumpyQLearner(q_network, target_network, torch.optim.Adam(q_network.parameters(),
+                                                                             lr=args.learning_rate, fused=True))
+    bare_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
+    optimizer = torch.optim.Adam(bare_network.parameters(), lr=args.learning_rate, fused=True)
 
     def full_step():
-        script.gradient_step(q_network, target_network, optimizer, rb.sample(args.batch_size), args.gamma, args.double_q)
+        learner.step(rb.sample(args.batch_size), args.gamma, args.double_q)
 
     x = torch.randn(args.batch_size, obs_dim)
     a = torch.randint(0, n_actions, (args.batch_size, 1))
     y = torch.randn(args.batch_size)
 
     def bare_step():
-        loss = ((q_network(x).gather(1, a).squeeze(1) - y) ** 2).mean()
+        loss = ((bare_network(x).gather(1, a).squeeze(1) - y) ** 2).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -1,12 +1,14 @@
-"""What one update costs, and what makes it cheaper: the optimizer's implementation and torch.compile.
+"""What one update costs, and what makes it cheaper: the optimizer's implementation, torch.compile,
+and the scripts' numpy update (the loss's gradient by hand, Adam on flat buffers).
 
     python benchmarks/update_cost.py              # every case (about 3 minutes on 2 cores)
     python benchmarks/update_cost.py --quick      # tiny batches and no compile (what the tests run)
 
 For each case (a script with one of its presets) it builds the script's own networks and runs the
 script's own update on a random batch of the preset's size, in one process, one torch thread:
-  1. the update with each Adam implementation torch offers (the per-parameter loop, foreach,
-     fused), interleaved, the second of two rounds timed;
+  1. the autograd update with each Adam implementation torch offers (the per-parameter loop,
+     foreach, fused) and the numpy update the scripts run on the CPU, interleaved, the second of
+     two rounds timed;
   2. with the networks wrapped in torch.compile (CPU inductor): the seconds the first update takes
      (compiling) and the steady-state time, beside the uncompiled one.
 PPO's update is K epochs of minibatch steps (`update_agent`); DDQN's is one gradient step.
@@ -18,6 +20,7 @@ Writes <output>.json and <output>.md.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -28,7 +31,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 import tyro
+from threadpoolctl import threadpool_limits
 
+from cleanrl_style.plumbing.numpy_nets import FlatAdam, linear_layers
 from common import check_cases, make_folder, script_module
 
 CASES = ["ddqn:cartpole", "ddqn:cartpole-fast", "ppo:lunarlander", "ppo:lunarlander-fast",
@@ -58,6 +63,7 @@ class Case:
     make_optimizer: callable
     update: callable  # update(optimizer) -> None
     updates_per_run: int
+    numpy_update: callable  # the script's update on the CPU: numpy, on copies of the networks
 
 
 def ppo_case(name: str, preset: str, quick: bool) -> Case:
@@ -84,9 +90,22 @@ def ppo_case(name: str, preset: str, quick: bool) -> Case:
                                  {"params": agent.critic.parameters(), "lr": args.critic_learning_rate}], **kwargs)
 
     rng = np.random.default_rng(0)
+    numpy_agent = copy.deepcopy(agent)
+    adam = FlatAdam(torch.optim.Adam([{"params": numpy_agent.actor.parameters(), "lr": args.actor_learning_rate},
+                                      {"params": numpy_agent.critic.parameters(), "lr": args.critic_learning_rate}]))
+    actor = linear_layers(numpy_agent.actor if name == "ppo" else numpy_agent.actor[0])
+    critic = linear_layers(numpy_agent.critic)
+    if name == "ppo":
+        def minibatch_step(mb):
+            return script.numpy_policy_step(actor, critic, mb, args)
+    else:
+        def minibatch_step(mb):
+            return script.numpy_policy_step(actor, critic, None, mb, args, args.action_std_init)
+    numpy_batch = tuple(x.numpy() for x in batch)
     return Case([agent.actor, agent.critic], make_optimizer,
                 lambda optimizer: script.update_agent(agent, optimizer, batch, args, rng, *extra),
-                -(-args.total_timesteps // args.update_timesteps))
+                -(-args.total_timesteps // args.update_timesteps),
+                lambda: script.numpy_update_agent(minibatch_step, adam, numpy_batch, args, rng))
 
 
 def ddqn_case(preset: str, quick: bool) -> Case:
@@ -102,23 +121,30 @@ def ddqn_case(preset: str, quick: bool) -> Case:
              (torch.rand(b) < 0.05).float())
     # `cartpole` ends after 500 episodes, its step budget a ceiling: it runs about 145k steps
     steps = min(args.total_timesteps, 145_000) if args.env_id == "CartPole-v1" else args.total_timesteps
+    numpy_q, numpy_target = copy.deepcopy(q_network), copy.deepcopy(target_network)
+    learner = script.NumpyQLearner(numpy_q, numpy_target, torch.optim.Adam(numpy_q.parameters(), lr=args.learning_rate))
+    numpy_batch = tuple(x.numpy() for x in batch)
     return Case([q_network, target_network],
                 lambda **kwargs: torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, **kwargs),
                 lambda optimizer: script.gradient_step(q_network, target_network, optimizer, batch, args.gamma,
                                                        args.double_q),
-                steps // args.train_frequency)
+                steps // args.train_frequency,
+                lambda: learner.step(numpy_batch, args.gamma, args.double_q))
 
 
 def seconds_per_update(case: Case, optimizer, repeats: int) -> float:
+    """Seconds per update with `optimizer`, or with None the numpy update's."""
     start = time.perf_counter()
     for _ in range(repeats):
-        case.update(optimizer)
+        case.update(optimizer) if optimizer is not None else case.numpy_update()
     return (time.perf_counter() - start) / repeats
 
 
 def measure(case: Case, repeats: int, with_compile: bool) -> dict:
     optimizers = {name: case.make_optimizer(**kwargs) for name, kwargs in OPTIMIZERS.items()}
+    optimizers["numpy"] = None  # the script's own update on the CPU
     case.update(optimizers["loop"])
+    case.numpy_update()
     if not repeats:  # about a second per variant
         repeats = max(2, int(1.0 / seconds_per_update(case, optimizers["loop"], 2)))
     row = {}
@@ -146,6 +172,7 @@ def measure(case: Case, repeats: int, with_compile: bool) -> dict:
 
 def main(config: Config) -> list[dict]:
     torch.set_num_threads(1)
+    threadpool_limits(1, user_api="blas")  # the numpy update's BLAS, on one thread as the scripts run it
     cases = CASES[:2] + CASES[3:4] if config.quick and config.cases == CASES else config.cases
     rows = []
     make_folder("update_cost.py", os.path.dirname(os.path.abspath(config.output)), "--output's folder")  # before hours of timing
@@ -167,13 +194,16 @@ def write(rows: list[dict], output: str) -> None:
     compiled = "compile_s" in rows[0]
     lines = [f"Measured on {os.cpu_count()} CPU cores, torch {torch.__version__}, one torch thread; "
              "milliseconds per update (PPO: all K epochs; DDQN: one gradient step).", "",
-             "| case | Adam loop | foreach | fused | fused/loop |"
+             "Autograd with each Adam implementation torch offers, and the scripts' own update on the CPU: the same "
+             "loss, its gradient by hand in numpy, Adam on flat buffers (plumbing/numpy_nets.py).", "",
+             "| case | Adam loop | foreach | fused | fused/loop | numpy | numpy/fused |"
              + (" compile s | compiled (fused) | uncompiled (fused) | updates per run | run's gain from compiling, s |"
                 if compiled else ""),
-             "|-|-|-|-|-|" + ("-|-|-|-|-|" if compiled else "")]
+             "|-|-|-|-|-|-|-|" + ("-|-|-|-|-|" if compiled else "")]
     for row in rows:
         line = (f"| {row['case']} | {row['loop_ms']:.3f} | {row['foreach_ms']:.3f} | {row['fused_ms']:.3f} | "
-                f"{row['fused_ms'] / row['loop_ms']:.2f} |")
+                f"{row['fused_ms'] / row['loop_ms']:.2f} | {row['numpy_ms']:.3f} | "
+                f"{row['numpy_ms'] / row['fused_ms']:.2f} |")
         if compiled:
             line += (f" {row['compile_s']:.1f} | {row['compiled_fused_ms']:.3f} | {row['fused_again_ms']:.3f} | "
                      f"{row['updates_per_run']} | {row['compile_run_gain_s']:.1f} |")

@@ -38,6 +38,7 @@ from cleanrl_style.plumbing.cli import BEYOND, Preset, RunFlags, Script, command
 from cleanrl_style.plumbing.envs import StandInAutoreset, close_envs, make_vector_env
 from cleanrl_style.plumbing.evaluation import evaluate_saved_model as evaluate_saved_policy
 from cleanrl_style.plumbing.logs import PhaseTimer
+from cleanrl_style.plumbing.numpy_nets import FlatAdam, layer, layer_norm_backward, layer_norm_forward, linear_backward
 from cleanrl_style.plumbing.processes import (SharedCounters, SharedEpisodes, SharedStreams, SharedWeights, Worker,
                                               shared_zeros)
 from cleanrl_style.plumbing.training import STOPS, Training, report
@@ -230,8 +231,8 @@ class ReplayBuffer:
             getattr(self, name)[:self.size] = state[name].numpy()
         self.rng.bit_generator.state = state["rng"]
 
-    def sample(self, batch_size: int, skip_next: int = 0) -> tuple[torch.Tensor, ...]:
-        """Uniformly, with replacement, as torch tensors sharing the sampled arrays' memory. With
+    def sample(self, batch_size: int, skip_next: int = 0) -> tuple[np.ndarray, ...]:
+        """Uniformly, with replacement (obs, actions, rewards, next obs, terminations). With
         `skip_next`, a full buffer leaves out the slots that the next `skip_next` transitions
         overwrite, which the collector process may be writing while the learner reads."""
         if skip_next and self.size == self.capacity:
@@ -239,7 +240,7 @@ class ReplayBuffer:
             idx = (self.pos + skip_next + offsets) % self.capacity
         else:
             idx = self.rng.integers(0, self.size, size=batch_size)
-        return tuple(torch.from_numpy(getattr(self, name)[idx]) for name in self.FIELDS)
+        return tuple(getattr(self, name)[idx] for name in self.FIELDS)
 
 
 def epsilon_at(episodes_done: int, start_e: float, end_e: float, decay: float) -> float:
@@ -274,6 +275,38 @@ def gradient_step(q_network: QNetwork, target_network: QNetwork, optimizer: torc
     loss.backward()
     optimizer.step()
     return loss.detach(), q_taken.detach().mean()
+
+
+class NumpyQLearner:
+    """`gradient_step` without autograd, on the CPU: the same targets and loss, the loss's gradient
+    derived by hand (a test checks it against autograd's), and torch's Adam on flat buffers that the
+    Q-network and the optimizer view (plumbing.numpy_nets)."""
+
+    def __init__(self, q_network: QNetwork, target_network: QNetwork, optimizer: torch.optim.Optimizer):
+        self.adam = FlatAdam(optimizer)  # first: it moves the parameters that the views below see
+        first, norm, _, last = q_network.network
+        self.first, self.norm, self.last, self.eps = layer(first), layer(norm), layer(last), norm.eps
+        self.online, self.target = NumpyQNetwork(q_network), NumpyQNetwork(target_network)
+
+    @np.errstate(all="ignore")  # a diverged run's NaNs pass silently, as in torch; check_finite stops it
+    def step(self, batch: tuple[np.ndarray, ...], gamma: float, double_q: bool) -> tuple[float, float]:
+        """One Adam step on a replay batch; return the loss and the mean Q(s, a)."""
+        obs, actions, rewards, next_obs, terminations = batch
+        rows = np.arange(len(obs))
+        next_q_target = self.target(next_obs)
+        next_value = next_q_target[rows, self.online(next_obs).argmax(1)] if double_q else next_q_target.max(1)
+        targets = rewards + gamma * (1.0 - terminations) * next_value
+        pre_norm = obs @ self.first.weight.T + self.first.bias
+        normed, normalised, inv_std = layer_norm_forward(self.norm, pre_norm, self.eps)
+        hidden = np.maximum(normed, 0.0)
+        q_taken = (hidden @ self.last.weight.T + self.last.bias)[rows, actions]
+        d_q = np.zeros((len(obs), len(self.last.bias)), dtype=np.float32)
+        d_q[rows, actions] = (2.0 / len(obs)) * (q_taken - targets)  # d MSE / d Q(s, a)
+        d_hidden = linear_backward(self.last, hidden, d_q)
+        d_pre_norm = layer_norm_backward(self.norm, normalised, inv_std, d_hidden * (normed > 0))
+        linear_backward(self.first, obs, d_pre_norm, need_input_grad=False)
+        self.adam.step()
+        return float(((q_taken - targets) ** 2).mean()), float(q_taken.mean())
 
 
 def steps_crossed(before: int, after: int, every: int) -> int:
@@ -388,7 +421,8 @@ def run_collector(connection, control, args: Args, run_dir: str, q_network: QNet
 
 
 def learn_beside_collector(collector: Worker, shared: Shared, args: Args, run: Training, q_network: QNetwork,
-                           target_network: QNetwork, optimizer: torch.optim.Optimizer, rb: ReplayBuffer) -> None:
+                           target_network: QNetwork, optimizer: torch.optim.Optimizer, learner: NumpyQLearner | None,
+                           rb: ReplayBuffer) -> None:
     """The learner's loop with --pipeline: log the collector's episodes, take the gradient steps due, sync the
     target as their env steps cross multiples of C, publish the weights, and pause the collector for checkpoints."""
     counters, gradient_steps = shared.counters, shared.counters["gradient_steps"]
@@ -407,8 +441,8 @@ def learn_beside_collector(collector: Worker, shared: Shared, args: Args, run: T
                 rb.pos, rb.size = counters["buffer_pos"], counters["buffer_size"]
                 # the environment step at which the serial loop takes this gradient step
                 step = args.train_frequency * (learning_from // args.train_frequency + gradient_steps + 1)
-                gradient_steps = replay_step(run, args, q_network, target_network, optimizer, rb, gradient_steps,
-                                             step, skip_next=2 * args.num_envs)
+                gradient_steps = replay_step(run, args, q_network, target_network, optimizer, learner, rb,
+                                             gradient_steps, step, skip_next=2 * args.num_envs)
                 if steps_crossed(step - args.train_frequency, step, args.target_network_frequency):
                     target_network.load_state_dict(q_network.state_dict())
                 shared.weights.publish(q_network, gradient_steps)
@@ -462,16 +496,22 @@ def checkpoint(run: Training, global_step: int, gradient_steps: int, autoreset: 
 
 
 def replay_step(run: Training, args: Args, q_network: QNetwork, target_network: QNetwork,
-                optimizer: torch.optim.Optimizer, rb: ReplayBuffer, gradient_steps: int, step: int, skip_next=0) -> int:
-    """The `gradient_steps`+1-th gradient step, on a replay batch, at env step `step`; every 100th logs the
-    TD loss and the mean Q(s, a), and stops the run where either diverged. Return the gradient steps taken."""
-    batch = tuple(t.to(run.device) for t in rb.sample(args.batch_size, skip_next))
-    loss, q_taken = gradient_step(q_network, target_network, optimizer, batch, args.gamma, args.double_q)
+                optimizer: torch.optim.Optimizer, learner: NumpyQLearner | None, rb: ReplayBuffer, gradient_steps: int,
+                step: int, skip_next=0) -> int:
+    """The `gradient_steps`+1-th gradient step, on a replay batch, at env step `step` (in numpy with a
+    `learner`, on the CPU); every 100th logs the TD loss and the mean Q(s, a), and stops the run where
+    either diverged. Return the gradient steps taken."""
+    batch = rb.sample(args.batch_size, skip_next)
+    if learner is not None:
+        loss, q_taken = learner.step(batch, args.gamma, args.double_q)
+    else:
+        loss, q_taken = gradient_step(q_network, target_network, optimizer,
+                                      tuple(torch.from_numpy(x).to(run.device) for x in batch), args.gamma, args.double_q)
     if (gradient_steps := gradient_steps + 1) % 100 == 0:
-        td_loss = loss.item()
+        td_loss = float(loss)
         run.check_finite({"td_loss": td_loss}, q_network, step)
         run.writer.add_scalar("losses/td_loss", td_loss, step)
-        run.writer.add_scalar("losses/q_values", q_taken.item(), step)
+        run.writer.add_scalar("losses/q_values", float(q_taken), step)
     return gradient_steps
 
 
@@ -493,6 +533,8 @@ def main(args: Args, preset: str = "") -> dict:
     if restored:
         run.restore({}, q_network=q_network, target_network=target_network, optimizer=optimizer)
         rb.restore(restored["replay_buffer"])
+    # on the CPU the gradient steps run in numpy on flat buffers that the network and the optimizer view
+    learner = NumpyQLearner(q_network, target_network, optimizer) if device.type == "cpu" else None
     if args.pipeline:
         shared = Shared(args, q_network, rb, restored)
         acting_network = copy.deepcopy(q_network).cpu()  # the collector never touches the learner's device
@@ -502,7 +544,7 @@ def main(args: Args, preset: str = "") -> dict:
     epsilon = epsilon_at(len(episodes.returns), args.start_e, args.end_e, args.epsilon_decay)
     try:
         if args.pipeline:
-            learn_beside_collector(collector, shared, args, run, q_network, target_network, optimizer, rb)
+            learn_beside_collector(collector, shared, args, run, q_network, target_network, optimizer, learner, rb)
         else:
             while len(episodes.returns) < args.total_episodes and global_step < args.total_timesteps:
                 # --- act, step, store: an autoreset step is no transition, so only the real ones count
@@ -517,7 +559,7 @@ def main(args: Args, preset: str = "") -> dict:
                 with timer("update"):
                     if global_step >= args.learning_starts and rb.size >= args.batch_size:
                         for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
-                            gradient_steps = replay_step(run, args, q_network, target_network, optimizer, rb,
+                            gradient_steps = replay_step(run, args, q_network, target_network, optimizer, learner, rb,
                                                          gradient_steps, global_step)
                             if device.type != "cpu":
                                 acting.q_network.sync()

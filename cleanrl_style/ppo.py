@@ -39,6 +39,8 @@ from cleanrl_style.plumbing.cli import BEYOND, Preset, RunFlags, Script, command
 from cleanrl_style.plumbing.envs import StandInAutoreset, close_envs, make_vector_env
 from cleanrl_style.plumbing.evaluation import evaluate_saved_model as evaluate_saved_policy
 from cleanrl_style.plumbing.logs import PhaseTimer, explained_variance
+from cleanrl_style.plumbing.numpy_nets import (FlatAdam, Layer, clip_grad_norm, linear_layers,
+                                               tanh_mlp_backward, tanh_mlp_forward)
 from cleanrl_style.plumbing.processes import SharedWeights, Worker, read_weights, shared_zeros
 from cleanrl_style.plumbing.training import STOPS, Training, report
 
@@ -378,6 +380,60 @@ def update_agent(agent: Agent, optimizer: torch.optim.Optimizer, batch: tuple[to
             "approx_kl": approx_kl.item(), "clipfrac": torch.stack(clipfracs).mean().item()}
 
 
+def numpy_policy_step(actor: list[Layer], critic: list[Layer], mb: tuple[np.ndarray, ...], args: Args) -> dict:
+    """The clipped loss of `update_agent` on one minibatch (obs, actions, old log-probs, advantages,
+    returns), its gradient derived by hand and written into the networks' gradient buffers; return
+    the loss's terms."""
+    obs, actions, old_logprobs, advantages, returns = mb
+    n, rows = len(obs), np.arange(len(obs))
+    actor_outputs, critic_outputs = tanh_mlp_forward(actor, obs), tanh_mlp_forward(critic, obs)
+    logits = actor_outputs[-1]
+    shifted = logits - logits.max(-1, keepdims=True)
+    log_probs = shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
+    probs = np.exp(log_probs)
+    entropy = -(probs * log_probs).sum(-1)
+    log_ratio = log_probs[rows, actions] - old_logprobs
+    ratio = np.exp(log_ratio)
+    if args.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std(ddof=1) + 1e-8)
+    unclipped, clipped = ratio * advantages, np.clip(ratio, 1.0 - args.clip_coef, 1.0 + args.clip_coef) * advantages
+    values = critic_outputs[-1][:, 0]
+    # d loss / d logits: the surrogate through the chosen branch of the min (the clipped branch
+    # carries none), d log pi(a) / d logits = onehot(a) - pi, and the entropy's -pi (log pi + H)
+    d_log_prob = np.where(unclipped <= clipped, -advantages / n, 0.0).astype(np.float32) * ratio
+    d_logits = probs * ((args.ent_coef / n) * (log_probs + entropy[:, None]) - d_log_prob[:, None])
+    d_logits[rows, actions] += d_log_prob
+    tanh_mlp_backward(actor, actor_outputs, d_logits)
+    tanh_mlp_backward(critic, critic_outputs, ((2.0 * args.vf_coef / n) * (values - returns))[:, None])
+    return {"policy_loss": -np.minimum(unclipped, clipped).mean(), "value_loss": ((values - returns) ** 2).mean(),
+            "entropy": entropy.mean(), "approx_kl": ((ratio - 1) - log_ratio).mean(),
+            "clipfrac": (np.abs(ratio - 1.0) > args.clip_coef).mean()}
+
+
+@np.errstate(all="ignore")  # a diverged run's NaNs pass silently, as in torch; check_finite stops it
+def numpy_update_agent(minibatch_step, adam: FlatAdam, batch: tuple[np.ndarray, ...], args: Args,
+                       minibatch_rng: np.random.Generator) -> dict[str, float]:
+    """`update_agent` without autograd, on the CPU: the same minibatches in the same order, the same loss.
+    `minibatch_step(minibatch)` writes the loss's gradient, derived by hand (the tests check it
+    against autograd's), into `adam`'s buffer and returns the loss's terms."""
+    clipfracs = []
+    for epoch in range(args.update_epochs):
+        shuffled, bounds = batch, [0, len(batch[0])]
+        if args.num_minibatches > 1:  # one gather per epoch; the minibatches are views of it
+            order = minibatch_rng.permutation(len(batch[0]))
+            shuffled = tuple(x[order] for x in batch)
+            bounds = [0, *np.cumsum([len(part) for part in np.array_split(order, args.num_minibatches)])]
+        for start, end in zip(bounds, bounds[1:]):
+            stats = minibatch_step(tuple(x[start:end] for x in shuffled))
+            if args.max_grad_norm is not None:
+                clip_grad_norm(adam.flat.grads, args.max_grad_norm)
+            adam.step()
+            clipfracs.append(stats["clipfrac"])
+        if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
+            break
+    return {**{name: float(value) for name, value in stats.items()}, "clipfrac": float(np.mean(clipfracs))}
+
+
 class Collector:
     """Steps the envs with the numpy policy and fills rollouts. It owns what must see every step in order:
     the observations, which envs autoreset next, the acting stream, the observation and reward statistics.
@@ -558,6 +614,8 @@ def main(args: Args, preset: str = "") -> dict:
         global_step, updates = restored["global_step"], restored["updates"]
         if obs_rms is not None:
             obs_rms = running_statistics(restored["collector"], prefix="obs_")
+    # on the CPU the update runs in numpy on flat buffers that the agent and the optimizer view
+    adam = FlatAdam(optimizer) if device.type == "cpu" else None
     source = (Pipeline if args.pipeline else Serial)(args, run.dir, agent, acting_seed, obs_dim, restored)
     if restored:
         source.publish(agent, updates)  # the weights of the checkpoint's last update act next
@@ -580,10 +638,15 @@ def main(args: Args, preset: str = "") -> dict:
             # --- returns, advantages and the update: K epochs of the clipped loss
             with timer("update"):
                 returns, advantages = returns_and_advantages(rollout, rollout.last_values, args)
-                batch = tuple(torch.from_numpy(x[rollout.real]).to(device) for x in (
-                    rollout.obs, rollout.actions, rollout.logprobs, advantages.astype(np.float32),
-                    returns.astype(np.float32)))
-                stats = update_agent(agent, optimizer, batch, args, minibatch_rng)
+                batch = tuple(x[rollout.real] for x in (rollout.obs, rollout.actions, rollout.logprobs,
+                                                         advantages.astype(np.float32), returns.astype(np.float32)))
+                if adam is not None:
+                    actor, critic = linear_layers(agent.actor), linear_layers(agent.critic)
+                    stats = numpy_update_agent(lambda mb: numpy_policy_step(actor, critic, mb, args), adam, batch,
+                                               args, minibatch_rng)
+                else:
+                    stats = update_agent(agent, optimizer, tuple(torch.from_numpy(x).to(device) for x in batch), args,
+                                         minibatch_rng)
 
             # --- logging, once per update
             writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)

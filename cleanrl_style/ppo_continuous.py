@@ -41,6 +41,8 @@ from cleanrl_style.plumbing.cli import BEYOND, Preset, RunFlags, Script, command
 from cleanrl_style.plumbing.envs import StandInAutoreset, close_envs, make_vector_env
 from cleanrl_style.plumbing.evaluation import evaluate_saved_model as evaluate_saved_policy
 from cleanrl_style.plumbing.logs import PhaseTimer, explained_variance
+from cleanrl_style.plumbing.numpy_nets import (FlatAdam, Layer, clip_grad_norm, linear_layers,
+                                               tanh_mlp_backward, tanh_mlp_forward)
 from cleanrl_style.plumbing.processes import SharedWeights, Worker, read_weights, shared_zeros
 from cleanrl_style.plumbing.training import STOPS, Training, report
 
@@ -409,6 +411,62 @@ def update_agent(agent: Agent, optimizer: torch.optim.Optimizer, batch: tuple[to
             "approx_kl": approx_kl.item(), "clipfrac": torch.stack(clipfracs).mean().item()}
 
 
+def numpy_policy_step(actor: list[Layer], critic: list[Layer], log_std: tuple[np.ndarray, np.ndarray] | None,
+                      mb: tuple[np.ndarray, ...], args: Args, scheduled_std: float) -> dict:
+    """The clipped loss of `update_agent` on one minibatch (obs, actions, old log-probs, advantages,
+    returns), its gradient derived by hand and written into the networks' gradient buffers (and, as
+    `log_std`'s (values, gradient), the learned log-std's); return the loss's terms."""
+    obs, actions, old_logprobs, advantages, returns = mb
+    n = len(obs)
+    actor_outputs, critic_outputs = tanh_mlp_forward(actor, obs), tanh_mlp_forward(critic, obs)
+    mean = np.tanh(actor_outputs[-1])
+    std = np.float32(scheduled_std) if log_std is None else np.exp(log_std[0])
+    z = (actions - mean) / std
+    log_std_sum = np.log(std).sum() if log_std is not None else np.log(std) * mean.shape[-1]
+    entropy = np.float32((0.5 + 0.5 * np.log(2 * np.pi)) * mean.shape[-1]) + log_std_sum
+    log_ratio = (-0.5 * z * z).sum(-1) - log_std_sum - np.float32(0.5 * np.log(2 * np.pi) * mean.shape[-1]) - old_logprobs
+    ratio = np.exp(log_ratio)
+    if args.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std(ddof=1) + 1e-8)
+    unclipped, clipped = ratio * advantages, np.clip(ratio, 1.0 - args.clip_coef, 1.0 + args.clip_coef) * advantages
+    values = critic_outputs[-1][:, 0]
+    # d loss / d log pi(a): the surrogate through the chosen branch of the min (the clipped branch
+    # carries none); d log pi(a) / d mean = (a - mean) / std^2, through the tanh
+    d_log_prob = np.where(unclipped <= clipped, -advantages / n, 0.0).astype(np.float32) * ratio
+    d_mean = d_log_prob[:, None] * z / std
+    tanh_mlp_backward(actor, actor_outputs, d_mean * (1.0 - mean * mean))
+    tanh_mlp_backward(critic, critic_outputs, ((2.0 * args.vf_coef / n) * (values - returns))[:, None])
+    if log_std is not None:  # d log pi(a) / d log std = z^2 - 1; the entropy's d H / d log std = 1
+        log_std[1][:] = (d_log_prob[:, None] * (z * z - 1.0)).sum(0) - args.ent_coef
+    return {"policy_loss": -np.minimum(unclipped, clipped).mean(), "value_loss": ((values - returns) ** 2).mean(),
+            "entropy": entropy, "approx_kl": ((ratio - 1) - log_ratio).mean(),
+            "clipfrac": (np.abs(ratio - 1.0) > args.clip_coef).mean()}
+
+
+@np.errstate(all="ignore")  # a diverged run's NaNs pass silently, as in torch; check_finite stops it
+def numpy_update_agent(minibatch_step, adam: FlatAdam, batch: tuple[np.ndarray, ...], args: Args,
+                       minibatch_rng: np.random.Generator) -> dict[str, float]:
+    """`update_agent` without autograd, on the CPU: the same minibatches in the same order, the same loss.
+    `minibatch_step(minibatch)` writes the loss's gradient, derived by hand (the tests check it
+    against autograd's), into `adam`'s buffer and returns the loss's terms."""
+    clipfracs = []
+    for epoch in range(args.update_epochs):
+        shuffled, bounds = batch, [0, len(batch[0])]
+        if args.num_minibatches > 1:  # one gather per epoch; the minibatches are views of it
+            order = minibatch_rng.permutation(len(batch[0]))
+            shuffled = tuple(x[order] for x in batch)
+            bounds = [0, *np.cumsum([len(part) for part in np.array_split(order, args.num_minibatches)])]
+        for start, end in zip(bounds, bounds[1:]):
+            stats = minibatch_step(tuple(x[start:end] for x in shuffled))
+            if args.max_grad_norm is not None:
+                clip_grad_norm(adam.flat.grads, args.max_grad_norm)
+            adam.step()
+            clipfracs.append(stats["clipfrac"])
+        if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
+            break
+    return {**{name: float(value) for name, value in stats.items()}, "clipfrac": float(np.mean(clipfracs))}
+
+
 class Collector:
     """Steps the envs with the numpy policy and fills rollouts. It owns what must see every step in order:
     the observations, which envs autoreset next, the acting stream, the observation and reward statistics.
@@ -601,6 +659,8 @@ def main(args: Args, preset: str = "") -> dict:
         global_step, updates = restored["global_step"], restored["updates"]
         if obs_rms is not None:
             obs_rms = running_statistics(restored["collector"], prefix="obs_")
+    # on the CPU the update runs in numpy on flat buffers that the agent and the optimizer view
+    adam = FlatAdam(optimizer) if device.type == "cpu" else None
     source = (Pipeline if args.pipeline else Serial)(args, run.dir, agent, acting_seed, obs_dim, action_dim, restored)
     if restored:
         source.publish(agent, updates)  # the weights of the checkpoint's last update act next
@@ -623,11 +683,18 @@ def main(args: Args, preset: str = "") -> dict:
             # --- returns, advantages and the update: K epochs of the clipped loss
             with timer("update"):
                 returns, advantages = returns_and_advantages(rollout, rollout.last_values, args)
-                batch = tuple(torch.from_numpy(x[rollout.real]).to(device) for x in (
-                    rollout.obs, rollout.actions, rollout.logprobs, advantages.astype(np.float32),
-                    returns.astype(np.float32)))
+                batch = tuple(x[rollout.real] for x in (rollout.obs, rollout.actions, rollout.logprobs,
+                                                         advantages.astype(np.float32), returns.astype(np.float32)))
                 action_std = report["action_std"]
-                stats = update_agent(agent, optimizer, batch, args, minibatch_rng, action_std)
+                if adam is not None:
+                    actor, critic = linear_layers(agent.actor[0]), linear_layers(agent.critic)
+                    log_std = None if agent.log_std is None else (agent.log_std.detach().numpy(),
+                                                                 agent.log_std.grad.numpy())
+                    stats = numpy_update_agent(lambda mb: numpy_policy_step(actor, critic, log_std, mb, args, action_std),
+                                               adam, batch, args, minibatch_rng)
+                else:
+                    stats = update_agent(agent, optimizer, tuple(torch.from_numpy(x).to(device) for x in batch), args,
+                                         minibatch_rng, action_std)
 
             # --- logging, once per update
             writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)

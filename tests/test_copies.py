@@ -11,8 +11,8 @@ import pytest
 
 IN_ALL_THREE = ["make_env"]
 IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "normalize_obs", "cut_value_weights", "discounted_returns",
-               "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "run_collector",
-               "checkpoint"]
+               "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "numpy_update_agent",
+               "run_collector", "checkpoint"]
 
 
 @pytest.mark.parametrize("name", IN_ALL_THREE)

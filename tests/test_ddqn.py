@@ -1,6 +1,7 @@
 """Tests of cleanrl_style/ddqn.py: the maths on hand-built inputs, the loop on a hand-countable
 environment, the CLI, the TensorBoard file, interruption and one learning run."""
 
+import copy
 import dataclasses
 import inspect
 import json
@@ -65,13 +66,13 @@ def test_replay_buffer_samples_only_stored_rows_whole(ddqn):
     rb.add(np.stack([values, -values], 1), values.astype(np.int64), values * 10, np.stack([values + 1, values], 1),
            (values == 9).astype(np.float32))
     obs, actions, rewards, next_obs, terminations = rb.sample(1000)
-    assert obs.shape == (1000, 2) and obs.dtype == torch.float32 and actions.dtype == torch.int64
+    assert obs.shape == (1000, 2) and obs.dtype == np.float32 and actions.dtype == np.int64
     rows = obs[:, 0]
     assert set(rows.tolist()) == set(range(10))  # never an empty slot, every stored row reachable
-    np.testing.assert_array_equal(actions.numpy(), rows.numpy())
-    np.testing.assert_array_equal(rewards.numpy(), rows.numpy() * 10)
-    np.testing.assert_array_equal(next_obs[:, 0].numpy(), rows.numpy() + 1)
-    np.testing.assert_array_equal(terminations.numpy(), (rows.numpy() == 9).astype(np.float32))
+    np.testing.assert_array_equal(actions, rows)
+    np.testing.assert_array_equal(rewards, rows * 10)
+    np.testing.assert_array_equal(next_obs[:, 0], rows + 1)
+    np.testing.assert_array_equal(terminations, (rows == 9).astype(np.float32))
 
 
 # --- schedules and targets --------------------------------------------------------------------
@@ -141,6 +142,32 @@ def test_the_gradient_step_takes_the_target_it_is_told(ddqn):
         optimizer = torch.optim.SGD(network.parameters(), lr=0.0)  # the loss as it was, the weights left alone
         loss, _ = ddqn.gradient_step(network, target_network, optimizer, batch, 0.9, double_q=double_q)
         torch.testing.assert_close(loss, torch.mean((q_taken - (batch[2] + 0.9 * next_value)) ** 2))
+
+
+@pytest.mark.parametrize("double_q", [True, False], ids=["double-q", "max-over-target"])
+def test_the_numpy_gradient_step_is_the_autograd_one(ddqn, double_q):
+    # 30 Adam steps on random replay batches, a LayerNorm away from the identity and 5% terminations:
+    # the same losses, mean Q-values and weights as gradient_step's
+    torch.manual_seed(0)
+    q_network, target_network = ddqn.QNetwork(4, 3, 32), ddqn.QNetwork(4, 3, 32)
+    with torch.no_grad():
+        q_network.network[1].weight.uniform_(0.5, 1.5)
+        q_network.network[1].bias.uniform_(-0.3, 0.3)
+    reference, reference_target = copy.deepcopy(q_network), copy.deepcopy(target_network)
+    learner = ddqn.NumpyQLearner(q_network, target_network, torch.optim.Adam(q_network.parameters(), lr=1e-3))
+    optimizer = torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        batch = (rng.normal(size=(64, 4)).astype(np.float32), rng.integers(0, 3, 64),
+                 rng.normal(size=64).astype(np.float32), rng.normal(size=(64, 4)).astype(np.float32),
+                 (rng.random(64) < 0.05).astype(np.float32))
+        loss, q_mean = learner.step(batch, 0.99, double_q)
+        torch_loss, torch_q_mean = ddqn.gradient_step(reference, reference_target, optimizer,
+                                                      tuple(torch.from_numpy(x) for x in batch), 0.99, double_q)
+        assert loss == pytest.approx(torch_loss.item(), rel=1e-5) and q_mean == pytest.approx(torch_q_mean.item(),
+                                                                                               rel=1e-5, abs=1e-6)
+    for mine, theirs in zip(q_network.parameters(), reference.parameters()):
+        np.testing.assert_allclose(mine.detach().numpy(), theirs.detach().numpy(), atol=1e-5)
 
 
 def test_steps_crossed_counts_every_multiple_in_a_jump(ddqn):
@@ -245,14 +272,15 @@ def test_epsilon_decays_once_per_episode_in_the_loop(ddqn, tmp_path):
 
 
 def test_the_loop_takes_the_target_double_q_names(ddqn, tmp_path, monkeypatch):
+    # on the CPU the loop's gradient steps are the numpy learner's
     told = []
-    step = ddqn.gradient_step
+    step = ddqn.NumpyQLearner.step
 
     def recorded(*arguments, **keywords):
         told.append(inspect.signature(step).bind(*arguments, **keywords).arguments["double_q"])
         return step(*arguments, **keywords)
 
-    monkeypatch.setattr(ddqn, "gradient_step", recorded)
+    monkeypatch.setattr(ddqn.NumpyQLearner, "step", recorded)
     for flag, double_q in [("--double-q", True), ("--no-double-q", False)]:
         told.clear()
         summary = ddqn.main(loop_args(ddqn, tmp_path / flag, flag))

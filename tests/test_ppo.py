@@ -1,6 +1,7 @@
 """Tests of cleanrl_style/ppo.py: returns, advantages and the loss on hand-built cases, the
 rollout on a hand-countable environment, the CLI, the TensorBoard file and one learning run."""
 
+import copy
 import dataclasses
 import errno
 import glob
@@ -19,6 +20,7 @@ from torch.utils.tensorboard import SummaryWriter
 from cleanrl_style.plumbing import training
 from cleanrl_style.plumbing.checkpoints import read_checkpoint, read_file
 from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
+from cleanrl_style.plumbing.numpy_nets import FlatAdam, linear_layers
 from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID, ROOT,
                      assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
                      assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run, assert_a_raising_env_stops_the_run,
@@ -240,6 +242,61 @@ def test_the_gradient_is_clipped_to_max_grad_norm(ppo):
                          np.random.default_rng(0))
         moved = (torch.cat([p.detach().ravel() for p in agent.parameters()]) - before).norm().item()
         assert moved == pytest.approx(0.05, rel=1e-4) if max_grad_norm else moved > 0.5
+
+
+def random_batch(agent, rng: np.random.Generator, size: int, obs_dim: int, n_actions: int):
+    """A batch whose old log-probabilities lie about 0.3 from the agent's, so that the ratio is clipped
+    on some rows and not on others."""
+    obs, actions = rng.normal(size=(size, obs_dim)).astype(np.float32), rng.integers(0, n_actions, size)
+    with torch.no_grad():
+        logprobs, _, _ = agent.policy_and_value(torch.from_numpy(obs), torch.from_numpy(actions))
+    old_logprobs = (logprobs.numpy() + rng.normal(0, 0.3, size)).astype(np.float32)
+    return obs, actions, old_logprobs, rng.normal(size=size).astype(np.float32), rng.normal(size=size).astype(np.float32)
+
+
+@pytest.mark.parametrize("norm_adv", [False, True], ids=["raw-advantages", "norm-adv"])
+def test_the_numpy_gradient_is_autograds(ppo, norm_adv):
+    args = dataclasses.replace(ppo.Args(), update_epochs=1, num_minibatches=1, norm_adv=norm_adv, ent_coef=0.05,
+                               vf_coef=0.7)
+    torch.manual_seed(0)
+    agent = ppo.Agent(8, 4, 32)
+    reference = copy.deepcopy(agent)
+    FlatAdam(torch.optim.Adam(agent.parameters()))  # the gradients into a flat buffer, as the script has them
+    batch = random_batch(agent, np.random.default_rng(0), 256, 8, 4)
+    stats = ppo.numpy_policy_step(linear_layers(agent.actor), linear_layers(agent.critic), batch, args)
+    # update_agent's one step leaves its loss's gradient in .grad (an SGD of lr 0 moves nothing)
+    torch_stats = ppo.update_agent(reference, torch.optim.SGD(reference.parameters(), lr=0.0),
+                                   tuple(torch.from_numpy(x) for x in batch), args, np.random.default_rng(0))
+    assert 0.1 < stats["clipfrac"] < 0.9  # both branches of the min carry rows
+    for name, value in torch_stats.items():
+        assert float(stats[name]) == pytest.approx(value, rel=1e-5, abs=1e-6), name
+    for mine, theirs in zip(agent.parameters(), reference.parameters()):
+        np.testing.assert_allclose(mine.grad.numpy(), theirs.grad.numpy(), atol=1e-5)
+
+
+def test_the_numpy_update_is_the_autograd_update(ppo):
+    # lunarlander-fast's update (8 minibatches x 10 epochs, normalised advantages, the norm clip), and a KL stop
+    for target_kl in (None, 0.02):
+        args = dataclasses.replace(ppo.PRESETS["lunarlander-fast"].args, target_kl=target_kl)
+        torch.manual_seed(0)
+        agent = ppo.Agent(8, 4, args.hidden_size)
+        reference = copy.deepcopy(agent)
+        groups = lambda a: [{"params": a.actor.parameters(), "lr": args.actor_learning_rate},  # noqa: E731
+                            {"params": a.critic.parameters(), "lr": args.critic_learning_rate}]
+        adam, optimizer = FlatAdam(torch.optim.Adam(groups(agent), fused=True)), torch.optim.Adam(groups(reference),
+                                                                                                     fused=True)
+        batch = random_batch(agent, np.random.default_rng(1), args.update_timesteps, 8, 4)
+        actor, critic = linear_layers(agent.actor), linear_layers(agent.critic)
+        stats = ppo.numpy_update_agent(lambda mb: ppo.numpy_policy_step(actor, critic, mb, args), adam, batch, args,
+                                       np.random.default_rng(2))
+        torch_stats = ppo.update_agent(reference, optimizer, tuple(torch.from_numpy(x) for x in batch), args,
+                                       np.random.default_rng(2))
+        steps = adam_steps(optimizer)
+        assert adam_steps(adam.optimizer) == steps and (steps == 80 if target_kl is None else 8 <= steps < 80)
+        for name, value in torch_stats.items():
+            assert stats[name] == pytest.approx(value, rel=1e-4, abs=1e-5), name
+        for mine, theirs in zip(agent.parameters(), reference.parameters()):
+            np.testing.assert_allclose(mine.detach().numpy(), theirs.detach().numpy(), atol=1e-5)
 
 
 # --- the rollout on a hand-countable environment -------------------------------------------

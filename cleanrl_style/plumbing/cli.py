@@ -29,7 +29,7 @@ class RunFlags:
     cuda: bool = False
     """train on CUDA when it is present (small networks train faster on the CPU)"""
     torch_threads: int = 1
-    """torch's intra-op threads; one is fastest for these small networks on a 2-core machine"""
+    """threads of torch and of numpy's BLAS; one is fastest for these small networks on a 2-core machine"""
     runs_dir: str = "runs"
     """the folder that holds the run folders"""
     capture_video: bool = False

@@ -19,6 +19,7 @@ import time
 import numpy as np
 import torch
 import torch.nn as nn
+from threadpoolctl import threadpool_limits
 
 from cleanrl_style.plumbing.checkpoints import (Diverged, check_finite, model, read_checkpoint, restore_random_streams,
                                                 resumed_args, save_model, write_checkpoint)
@@ -49,13 +50,14 @@ STOPS = (KeyboardInterrupt, Terminated, WorkerFailed, Diverged, WriteFailed, OSE
 
 
 def seed_everything(args) -> torch.device:
-    """Seed python, numpy and torch with args.seed, set torch's threads and determinism, and return
+    """Seed python, numpy and torch with args.seed, set torch's and BLAS's threads and determinism, and return
     the device to train on (CUDA where asked and present)."""
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.torch_threads)
+    threadpool_limits(args.torch_threads, user_api="blas")  # numpy's gradient steps (plumbing.numpy_nets)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
     if args.cuda and device.type == "cpu":
         print("CUDA is not available; training on the CPU", file=sys.stderr)

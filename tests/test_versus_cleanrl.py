@@ -1,0 +1,34 @@
+"""benchmarks/versus_cleanrl.py with a stand-in for CleanRL's script (it prints an SPS as CleanRL's
+does): every round runs the three scripts, and the table and the ratios are written. The SPS are
+benchmark output, never test assertions."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+import versus_cleanrl
+
+
+@pytest.mark.slow
+def test_the_rounds_run_every_script_and_write_the_ratios(tmp_path):
+    stand_in = tmp_path / "cleanrl_ppo.py"
+    stand_in.write_text("import sys\nassert '--runs-dir' in sys.argv and '--num-envs' in sys.argv\nprint('SPS: 1000')\n")
+    output = str(tmp_path / "versus")
+    results = versus_cleanrl.main(versus_cleanrl.Config(cleanrl_script=str(stand_in), rounds=1,
+                                                        total_timesteps=4096, output=output))
+    assert results["sps"]["CleanRL ppo.py"] == [1000]
+    ours = results["sps"]["ppo.py lunarlander-fast --pipeline"] + results["sps"]["ppo.py lunarlander-fast (serial)"]
+    assert len(ours) == 2 and all(value > 0 for value in ours)
+    assert results["ratio_to_cleanrl"]["CleanRL ppo.py"] == 1.0
+    with open(output + ".json") as f:
+        assert json.load(f) == results
+    assert "| CleanRL ppo.py | 1000 | 1000 | 1.00x |" in open(output + ".md").read()
+
+
+def test_a_missing_cleanrl_script_is_one_line(tmp_path):
+    result = subprocess.run([sys.executable, versus_cleanrl.__file__, "--cleanrl-script", str(tmp_path / "nope.py")],
+                            capture_output=True, text=True)
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert result.stderr.strip() == f"versus_cleanrl.py: --cleanrl-script {tmp_path / 'nope.py'} is no file"
