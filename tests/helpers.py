@@ -207,6 +207,7 @@ COMMON_BAD_INPUTS = [
     (["--runs-dir", "/proc/nope"], "--runs-dir /proc/nope: cannot make the folder"),
     (["--runs-dir", __file__], f"--runs-dir {__file__} is a file, not a folder"),
     (["--checkpoint-frequency", "-1"], "--checkpoint-frequency cannot be negative"),
+    (["--pause-at-step", "-1"], "--pause-at-step cannot be negative"),
     (["--resume", "/no/such/run"], "--resume /no/such/run: no such run folder"),
     (["--resume", os.path.dirname(__file__)], "the run folder has no checkpoint.pt"),
     (["--load-model", "/no/such.cleanrl_model"], "/no/such.cleanrl_model does not exist"),
@@ -427,14 +428,16 @@ def assert_curves_continue(run_dir: str, episodes: int) -> None:
 
 
 def assert_resume_goes_on_as_the_uninterrupted_run(script, make_args, runs_dir, total: int, checkpoint_at: int,
-                                                   model_key: str, exact: bool) -> None:
-    """Run `total` steps at once, and `checkpoint_at` steps then resumed up to `total`
+                                                   model_key: str, exact: bool, stop_flag: str = "--total-timesteps") -> None:
+    """Run `total` steps at once, and `checkpoint_at` steps (a budget of `stop_flag` "--total-timesteps", or a
+    pause, "--pause-at-step") then resumed up to `total`
     (`make_args(runs_dir, *flags)` builds the args of a ChoiceEnv run). Where `exact` (an episode ended, or the
     envs had just reset, at the checkpoint), the resumed run is the uninterrupted one: the same
     returns and the same weights. Otherwise the episodes finished by the checkpoint are kept and
     the interrupted ones dropped. Either way the curves continue and the run is marked done."""
     whole = script.main(make_args(runs_dir / "whole"))
-    first = script.main(make_args(runs_dir / "part", "--total-timesteps", str(checkpoint_at)))
+    first = script.main(make_args(runs_dir / "part", stop_flag, str(checkpoint_at)))
+    assert first["terminated"] == (stop_flag == "--pause-at-step")
     state, path = read_checkpoint(first["run_dir"], script.SCRIPT.name)
     assert state["global_step"] == first["global_step"] >= checkpoint_at and path.endswith("checkpoint.pt")
     rest = script.main(make_args(runs_dir / "part", "--resume", first["run_dir"]))

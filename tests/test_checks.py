@@ -63,6 +63,7 @@ def test_the_run_flags_are_checked():
     assert refusal(checks.check_run_flags, seed=2**31).startswith("--seed must lie in")
     assert refusal(checks.check_run_flags, torch_threads=0) == "--torch-threads must be at least 1, got 0"
     assert refusal(checks.check_run_flags, eval_episodes=-1) == "--eval-episodes and --checkpoint-frequency cannot be negative"
+    assert refusal(checks.check_run_flags, pause_at_step=-5) == "--pause-at-step cannot be negative"
     assert refusal(checks.check_run_flags, resume="R", load_model="M") == \
         "--resume continues a training run: not with --load-model"
     checks.check_run_flags(Args())

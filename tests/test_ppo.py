@@ -462,6 +462,14 @@ def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo, tmp_path, update_ti
                                                    tmp_path, 60, checkpoint_at, "agent", exact)
 
 
+@pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
+def test_a_paused_run_resumes_as_the_uninterrupted_one(ppo, tmp_path, pipeline):
+    # --pause-at-step 30 stops at the update ending at step 36, its budget (and so its lr schedule) untouched
+    extra = ["--update-timesteps", "12", "--anneal-lr", "--pipeline" if pipeline else "--no-pipeline"]
+    assert_resume_goes_on_as_the_uninterrupted_run(ppo, lambda runs_dir, *flags: choice_args(ppo, runs_dir, *extra, *flags),
+                                                   tmp_path, 60, 30, "agent", True, stop_flag="--pause-at-step")
+
+
 def test_a_bad_checkpoint_falls_back_or_is_refused(ppo, tmp_path, capsys):
     assert_a_bad_checkpoint_falls_back_or_is_refused(
         ppo, lambda runs_dir: choice_args(ppo, runs_dir, "--checkpoint-frequency", "24"), tmp_path, capsys)

@@ -158,6 +158,22 @@ def test_sigterm_makes_the_next_checkpoint_due_and_that_checkpoint_ends_the_loop
     assert summary["terminated"] and not os.path.exists(os.path.join(run.dir, "completed.json"))
 
 
+def test_pause_at_step_makes_a_checkpoint_due_there_that_ends_the_loop_as_sigterm_does(tmp_path, capsys):
+    run = start(tmp_path, checkpoint_frequency=0, pause_at_step=40)
+    assert not run.checkpoint_due(0, 39, at_end=False)
+    assert not run.checkpoint_due(39, 44, at_end=True) and not run.terminating  # the budget ends there: it finishes
+    assert run.checkpoint_due(39, 44, at_end=False) and run.terminating
+    run.model = lambda: dict(hidden_size=4, agent={"w": torch.zeros(2)})
+    with pytest.raises(training.Terminated):
+        run.checkpoint(44, updates=3)
+    run.stop(training.Terminated(), 44)
+    assert capsys.readouterr().err.strip() == (f"paused (--pause-at-step) at step 44; the checkpoint is "
+                                               f"{run.checkpoint_path}; resume with: python cleanrl_style/toy.py "
+                                               f"--resume {run.dir}")
+    run.end_training(44)
+    assert run.finish(None, {})["terminated"] and not os.path.exists(os.path.join(run.dir, "completed.json"))
+
+
 def test_a_second_sigterm_during_the_checkpoint_leaves_it_whole(tmp_path, monkeypatch):
     run = start(tmp_path, checkpoint_frequency=10)
     write = training.write_checkpoint

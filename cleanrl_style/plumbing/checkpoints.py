@@ -26,7 +26,7 @@ from cleanrl_style.plumbing.runfolder import MODEL_SUFFIX
 CHECKPOINT = "checkpoint.pt"
 # the flags a resumed run may change: its budgets, its outputs, its threads (those its Args have)
 RESUMABLE = ("total_timesteps", "total_episodes", "checkpoint_frequency", "eval_episodes", "eval_stochastic",
-             "save_model", "capture_video", "torch_threads", "runs_dir", "resume")
+             "save_model", "capture_video", "torch_threads", "runs_dir", "resume", "pause_at_step")
 
 
 class CheckpointError(ValueError):

@@ -59,6 +59,7 @@ def check_run_flags(args) -> None:
     if not args.load_model:
         require_at_least_one(args, *[name for name in ("total_timesteps", "total_episodes") if hasattr(args, name)])
     require_not_negative(args, "eval_episodes", "checkpoint_frequency")
+    require_not_negative(args, "pause_at_step")
     if not 0 <= args.seed < 2**31:
         raise ValueError(f"--seed must lie in [0, 2**31), got {args.seed}")
     if args.resume and args.load_model:

@@ -46,6 +46,8 @@ class RunFlags:
     """environment steps between checkpoints into the run folder, plus one at the end (0: none)"""
     resume: str | None = None
     """continue the run in this run folder from its checkpoint; other flags must match it, except the budgets"""
+    pause_at_step: int = 0
+    """stop at the first checkpoint at or past this env step, as SIGTERM does, for --resume to go on (0: never)"""
 
 
 @dataclass(frozen=True)

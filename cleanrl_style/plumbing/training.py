@@ -94,7 +94,7 @@ class Training:
         self.model = dict
         # SIGTERM only asks: a second one during the checkpoint changes nothing, and the processes
         # this one forks (the collector, async envs) keep the handler and go on until they are told
-        self.terminating, self.sigterm = False, None
+        self.terminating, self.pausing, self.sigterm = False, False, None
         if threading.current_thread() is threading.main_thread():
             self.sigterm = signal.signal(signal.SIGTERM, self.ask_to_terminate)
 
@@ -135,8 +135,11 @@ class Training:
     def checkpoint_due(self, step_before: int, global_step: int, at_end: bool) -> bool:
         """Whether the steps from `step_before` to `global_step` crossed a multiple of
         --checkpoint-frequency, or the run is `at_end` (a checkpoint is written there too), or
-        SIGTERM came (with --checkpoint-frequency 0 too)."""
+        SIGTERM came or --pause-at-step is reached (with --checkpoint-frequency 0 too; a run whose
+        budget ends there finishes instead)."""
         every = self.args.checkpoint_frequency
+        if self.args.pause_at_step and global_step >= self.args.pause_at_step and not at_end:
+            self.terminating = self.pausing = True
         return self.terminating or bool(every) and (at_end or global_step // every > step_before // every)
 
     def checkpoint(self, global_step: int, **state) -> None:
@@ -175,7 +178,8 @@ class Training:
             print(f"\ninterrupted at step {global_step}{where}; closing the run", file=sys.stderr)
         elif isinstance(error, Terminated):
             self.terminated = True
-            print(f"\nterminated (SIGTERM) at step {global_step}; the checkpoint is {self.checkpoint_path}; "
+            why = "paused (--pause-at-step)" if self.pausing else "terminated (SIGTERM)"
+            print(f"\n{why} at step {global_step}; the checkpoint is {self.checkpoint_path}; "
                   f"resume with: python cleanrl_style/{self.script} --resume {self.dir}", file=sys.stderr)
         elif isinstance(error, OSError) and error.errno not in WRITE_ERRORS:
             raise error
