@@ -8,17 +8,24 @@ Each claim is a metric computed per seed and a test that decides it:
   a stratified bootstrap (each setting's seeds resampled with replacement, 10,000 times; Agarwal
   et al., NeurIPS 2021). The claim is reproduced when the whole interval lies in the claimed
   direction from 0, not reproduced when it lies the other way, and inconclusive when it holds 0
-  (or a setting has a single seed). The row also gives the probability of improvement, P(a seed
+  or the seeds are too few (below). The row also gives the probability of improvement, P(a seed
   of the variation beats a seed of the best setting);
 - against zero (a trend): the same with the interval of the seeds' IQM;
+- too few seeds: whatever its interval, a difference is inconclusive when the seeds could not
+  support it even if every one of them agreed. The smallest one-sided p-value of an exact test
+  (the permutation test of two settings' seeds, 1 / C(n + m, n); the sign-flip test of one
+  setting's seeds against 0, 1 / 2^n) must be at most 0.025, the tail of the 95% interval: two
+  settings need 4 seeds each (or 3 against 5), one setting against 0 needs 6;
 - against a range (a level such as "close to 200"): the mean over seeds inside the range, or not;
 - a spread ("higher variance"): the std over seeds at least 1.5x the best's (reproduced), at
-  most 1/1.5x (not reproduced), or in between (inconclusive).
+  most 1/1.5x (not reproduced), or in between (inconclusive), with as many seeds as a
+  difference of two settings needs (above).
 A claim whose presets the sweep has not finished reads "not run".
 """
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Callable
@@ -27,8 +34,8 @@ import numpy as np
 import tyro
 
 from cleanrl_style.plumbing.runfolder import Run
-from common import (RUNS_DIR, difference_interval, fail, final_return, iqm, iqm_interval, iqm_text, load_sweeps,
-                    make_folder, mean_std, probability_of_improvement, trailing_mean)
+from common import (RECORDS_DIR, RUNS_DIR, difference_interval, fail, final_return, iqm, iqm_interval, iqm_text,
+                    load_sweep, load_sweeps, make_folder, mean_std, probability_of_improvement, trailing_mean)
 
 REPORT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
 
@@ -80,6 +87,29 @@ def mean_curve_peak(runs: list[Run], window: int = 100) -> float:
 # --- tests -------------------------------------------------------------------------------------
 
 
+# a 95% interval leaves 2.5% on each side: a one-sided claim needs an exact test that can reach it
+TAIL = 0.025
+
+
+def smallest_p(seeds: int, other: int | None = None) -> float:
+    """The smallest one-sided p-value an exact test can reach with these seeds, all of them agreeing:
+    the permutation test of `seeds` against `other` seeds (1 / C(seeds + other, seeds): only the one
+    split of the pooled values as extreme as the observed one), or the sign-flip test of `seeds`
+    values against 0 (1 / 2^seeds)."""
+    if other is None:
+        return 0.5 ** seeds
+    return 1.0 / math.comb(seeds + other, seeds)
+
+
+def too_few_seeds(seeds: int, other: int | None = None) -> str | None:
+    """Why `seeds` (against `other`) cannot support a difference at the 95% interval's level, or None."""
+    p = smallest_p(seeds, other)
+    if p <= TAIL:
+        return None
+    counts = f"{seeds} against {other} seeds" if other is not None else f"{seeds} seeds against 0"
+    return f"too few seeds: {counts} reach at best p = {p:.3f} in an exact test, above {TAIL}"
+
+
 def against_best(values: list[float], best: list[float], direction: int, what: str) -> tuple[str, str]:
     """(verdict, why) for 'the variation's metric is lower (direction -1) / higher (+1) than the best's'."""
     low, high = difference_interval(values, best)
@@ -87,28 +117,27 @@ def against_best(values: list[float], best: list[float], direction: int, what: s
            f"{mean_std(values)} and {mean_std(best)}; seeds {len(values)} and {len(best)}); difference of IQMs "
            f"{iqm(values) - iqm(best):+.1f}, 95% interval [{low:+.1f}, {high:+.1f}]; probability of improvement "
            f"{probability_of_improvement(values, best):.2f}")
-    return decide(direction, low, high, min(len(values), len(best))), why
+    return decide(direction, low, high, too_few_seeds(len(values), len(best)), why)
 
 
 def against_zero(values: list[float], direction: int, what: str) -> tuple[str, str]:
     """(verdict, why) for 'the metric is below (direction -1) / above (+1) zero'."""
     low, high = iqm_interval(values)
     why = f"{what}: IQM {iqm_text(values)} (mean +/- std {mean_std(values)}) over {len(values)} seeds"
-    return decide(direction, low, high, len(values)), why
+    return decide(direction, low, high, too_few_seeds(len(values)), why)
 
 
-def decide(direction: int, low: float, high: float, seeds: int) -> str:
+def decide(direction: int, low: float, high: float, too_few: str | None, why: str) -> tuple[str, str]:
     """The verdict of a 95% interval [low, high] for a claim that the statistic lies on the side
-    `direction` of 0: reproduced if all of the interval does, not reproduced if all of it lies on
-    the other side, inconclusive if it holds 0 or rests on a single seed."""
+    `direction` of 0, with `why`: reproduced if all of the interval does, not reproduced if all of
+    it lies on the other side, inconclusive if it holds 0 or the seeds are too few (`too_few` says
+    why; the interval's own verdict is then given beside it)."""
     signed = sorted((direction * low, direction * high))
-    if seeds < 2:
-        return "inconclusive"
-    if signed[0] > 0:
-        return "reproduced"
-    if signed[1] < 0:
-        return "not reproduced"
-    return "inconclusive"
+    verdict = "reproduced" if signed[0] > 0 else "not reproduced" if signed[1] < 0 else "inconclusive"
+    if too_few is None:
+        return verdict, why
+    aside = f" (the interval alone: {verdict})" if verdict != "inconclusive" else ""
+    return "inconclusive", f"{why}; {too_few}{aside}"
 
 
 def in_range(value: float, low: float, high: float, what: str) -> tuple[str, str]:
@@ -119,8 +148,12 @@ def in_range(value: float, low: float, high: float, what: str) -> tuple[str, str
 def wider_spread(values: list[float], best: list[float], what: str) -> tuple[str, str]:
     ratio = float(np.std(values) / max(np.std(best), 1e-9))
     verdict = "reproduced" if ratio >= 1.5 else "not reproduced" if ratio <= 1 / 1.5 else "inconclusive"
-    return verdict, (f"std over seeds of {what}: {np.std(values):.1f} against the best setting's "
-                     f"{np.std(best):.1f} ({ratio:.2f}x; 1.5x or more reproduces, 1/1.5x or less refutes)")
+    why = (f"std over seeds of {what}: {np.std(values):.1f} against the best setting's "
+           f"{np.std(best):.1f} ({ratio:.2f}x; 1.5x or more reproduces, 1/1.5x or less refutes)")
+    too_few = too_few_seeds(len(values), len(best))
+    if too_few is None:
+        return verdict, why
+    return "inconclusive", f"{why}; {too_few}" + (f" (the ratio alone: {verdict})" if verdict != "inconclusive" else "")
 
 
 # --- the claims --------------------------------------------------------------------------------
@@ -246,19 +279,40 @@ class Config:
     """the sweeps to read (a preset found in two is taken from the first)"""
     runs_root: str = RUNS_DIR
     """the folder that holds the sweeps (runs/ at the top of the repository)"""
+    records_root: str = RECORDS_DIR
+    """the sweeps' records (reproduce.py --records-root), read for seeds without a run folder under --runs-root"""
     output: str = os.path.join(REPORT_DIR, "REPRODUCTION.md")
     """the Markdown file; only the block between its claims.py markers is rewritten"""
 
 
-def render(rows: list[dict]) -> str:
-    """The generated block: a table row per claim and the count of each verdict."""
+def render(rows: list[dict], times: list[str] | None = None) -> str:
+    """The generated block: a table row per claim, the count of each verdict, and the sweeps' time."""
     counts = {v: sum(r["verdict"] == v for r in rows) for v in ("reproduced", "not reproduced", "inconclusive", "not run")}
     lines = [BEGIN, "| # | script | preset | the report's claim | verdict | what we measured |", "|-|-|-|-|-|-|"]
     for i, r in enumerate(rows, 1):
         preset = f"`{r['preset']}`" + (f" vs `{r['best']}`" if r["best"] else "")
         lines.append(f"| {i} | {r['script']} | {preset} | {r['claim']} | **{r['verdict']}** | {r['why']} |")
-    lines += ["", "Verdicts: " + ", ".join(f"{n} {v}" for v, n in counts.items()) + ".", END]
+    lines += ["", "Verdicts: " + ", ".join(f"{n} {v}" for v, n in counts.items()) + ".", *(times or []), END]
     return "\n".join(lines) + "\n"
+
+
+def study_time(sweeps: dict[str, dict[tuple[str, str], list[Run]]], workers: int = 2) -> list[str]:
+    """The time each sweep took, from its runs' own wall seconds (completed.json), with the three
+    presets that took longest; the hours `workers` at a time assume the runs kept every worker busy."""
+    lines = ["", f"How long the study takes: each run's wall seconds as it reported them, {workers} runs at a time "
+             "on the 2-core machine.", "",
+             f"| sweep | runs | hours of runs | hours, {workers} at a time | the longest presets (minutes a run) |",
+             "|-|-|-|-|-|"]
+    total_runs, total_seconds = 0, 0.0
+    for sweep, runs in sweeps.items():
+        seconds = {f"{s}:{p}": [float(r.summary.get("seconds", 0.0)) for r in seeds] for (s, p), seeds in runs.items()}
+        count, spent = sum(len(v) for v in seconds.values()), sum(sum(v) for v in seconds.values())
+        longest = sorted(seconds.items(), key=lambda item: -sum(item[1]))[:3]
+        named = ", ".join(f"`{name}` {np.mean(v) / 60:.0f}" for name, v in longest)
+        lines.append(f"| `{sweep}` | {count} | {spent / 3600:.1f} | {spent / 3600 / workers:.1f} | {named} |")
+        total_runs, total_seconds = total_runs + count, total_seconds + spent
+    lines.append(f"| all | {total_runs} | {total_seconds / 3600:.1f} | {total_seconds / 3600 / workers:.1f} | |")
+    return lines
 
 
 def write_block(path: str, block: str) -> None:
@@ -274,12 +328,14 @@ def write_block(path: str, block: str) -> None:
 
 
 def main(config: Config) -> list[dict]:
-    runs = load_sweeps(config.runs_root, config.sweeps)
+    runs = load_sweeps(config.runs_root, config.sweeps, config.records_root)
     if not runs:  # nothing to judge: the verdicts in place stay
-        fail("claims.py", f"no finished runs of {', '.join(config.sweeps)} under {config.runs_root}")
+        fail("claims.py", f"no finished runs of {', '.join(config.sweeps)} under {config.runs_root} "
+                          f"or in {config.records_root}")
     make_folder("claims.py", os.path.dirname(os.path.abspath(config.output)), "--output's folder")
     rows = judge(CLAIMS, runs)
-    write_block(config.output, render(rows))
+    times = study_time({sweep: load_sweep(config.runs_root, sweep, config.records_root) for sweep in config.sweeps})
+    write_block(config.output, render(rows, times))
     for r in rows:
         print(f"{r['verdict']:>15}  {r['script']}:{r['preset']}  {r['claim']}")
     print(config.output)

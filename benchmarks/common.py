@@ -1,6 +1,6 @@
 """What the benchmarks share: the scripts (named in 'script:preset' cases), a sweep's finished runs
-(each read with the package's run-folder reader, cleanrl_style/plumbing/runfolder.py), the
-summaries every table uses, and the one way to stop on bad input."""
+(each read with the package's run-folder reader, cleanrl_style/plumbing/runfolder.py, or from its
+record), the summaries every table uses, and the one way to stop on bad input."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import glob
 import importlib
 import importlib.util
 import itertools
+import json
 import os
 import sys
 from types import ModuleType
@@ -23,6 +24,9 @@ _fresh_count = itertools.count()
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS_DIR = os.path.join(ROOT, "cleanrl_style")
 RUNS_DIR = os.path.join(ROOT, "runs")  # the sweeps' home, wherever the benchmarks are started from
+# the study's records, committed: what its figures and verdicts are computed from once runs/ is gone
+RECORDS_DIR = os.path.join(ROOT, "benchmarks", "results", "records")
+RECORD_SUFFIX = ".npz"
 SCRIPTS = ("ddqn", "ppo", "ppo_continuous")
 
 
@@ -78,25 +82,70 @@ def script_presets(name: str, directory: str = SCRIPTS_DIR) -> dict:
 # --- a sweep's runs ------------------------------------------------------------------------------
 
 
-def load_sweep(runs_root: str, sweep: str) -> dict[tuple[str, str], list[Run]]:
-    """{(script, preset): [Run per finished seed]} of a sweep; unfinished runs are left out."""
-    runs: dict[tuple[str, str], list[Run]] = {}
+def load_sweep(runs_root: str, sweep: str, records_root: str | None = None) -> dict[tuple[str, str], list[Run]]:
+    """{(script, preset): [Run per finished seed]} of a sweep, in seed order; unfinished runs are
+    left out. A seed without a finished run folder under runs_root is read from its record under
+    records_root, if one is given and holds it."""
+    found: dict[tuple[str, str, str], Run] = {}
     pattern = os.path.join(glob.escape(os.path.join(runs_root, sweep)), "*", "*", "seed-*", "*", COMPLETED)
     for marker in sorted(glob.glob(pattern)):
         run_dir = os.path.dirname(marker)
-        preset_dir = os.path.dirname(os.path.dirname(run_dir))
-        key = (os.path.basename(os.path.dirname(preset_dir)), os.path.basename(preset_dir))
-        runs.setdefault(key, []).append(read_run(run_dir))
+        seed_dir = os.path.dirname(run_dir)
+        preset_dir = os.path.dirname(seed_dir)
+        key = (os.path.basename(os.path.dirname(preset_dir)), os.path.basename(preset_dir), os.path.basename(seed_dir))
+        found.setdefault(key, read_run(run_dir))
+    if records_root is not None:
+        pattern = os.path.join(glob.escape(os.path.join(records_root, sweep)), "*", "*", "seed-*" + RECORD_SUFFIX)
+        for path in sorted(glob.glob(pattern)):
+            preset_dir = os.path.dirname(path)
+            key = (os.path.basename(os.path.dirname(preset_dir)), os.path.basename(preset_dir),
+                   os.path.basename(path)[:-len(RECORD_SUFFIX)])
+            if key not in found:
+                found[key] = read_record(path)
+    runs: dict[tuple[str, str], list[Run]] = {}
+    for (script, preset, seed) in sorted(found, key=lambda k: (k[0], k[1], int(k[2].removeprefix("seed-")))):
+        runs.setdefault((script, preset), []).append(found[script, preset, seed])
     return runs
 
 
-def load_sweeps(runs_root: str, sweeps: list[str]) -> dict[tuple[str, str], list[Run]]:
+def load_sweeps(runs_root: str, sweeps: list[str], records_root: str | None = None) -> dict[tuple[str, str], list[Run]]:
     """The finished runs of several sweeps; a preset in two comes from the first named."""
     runs: dict[tuple[str, str], list[Run]] = {}
     for sweep in sweeps:
-        for key, seeds in load_sweep(runs_root, sweep).items():
+        for key, seeds in load_sweep(runs_root, sweep, records_root).items():
             runs.setdefault(key, seeds)
     return runs
+
+
+# --- records: a finished run in a small file, to commit -----------------------------------------
+# A sweep's run folders (event files, checkpoints, models) stay out of the repository; a record
+# keeps what the study's figures, tables and verdicts read of a run: its episodes' returns, env
+# steps and seconds, and its completed.json. It is a numpy .npz read without pickle.
+
+
+def record_path(records_root: str, sweep: str, script: str, preset: str, seed: int) -> str:
+    return os.path.join(records_root, sweep, script, preset, f"seed-{seed}{RECORD_SUFFIX}")
+
+
+def write_record(run: Run, path: str) -> None:
+    """Write `run` as a record at `path` (atomically: a record is whole or absent)."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    summary = {name: value for name, value in run.summary.items() if name != "episode_seconds"}  # = seconds
+    partial = path + ".partial"
+    with open(partial, "wb") as f:
+        np.savez_compressed(f, returns=run.returns.astype(np.float32), steps=run.steps.astype(np.int64),
+                            seconds=run.seconds.astype(np.float32), summary=np.array(json.dumps(summary)))
+    os.replace(partial, path)
+
+
+def read_record(path: str) -> Run:
+    """The run a record holds; ValueError if the file is not a record."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return Run(returns=f["returns"].astype(np.float64), steps=f["steps"].astype(np.int64),
+                       seconds=f["seconds"].astype(np.float64), summary=json.loads(str(f["summary"])))
+    except (OSError, KeyError, ValueError) as error:
+        raise ValueError(f"{path} is not a run record ({error})") from None
 
 
 # --- summaries -------------------------------------------------------------------------------

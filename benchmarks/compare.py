@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import tyro
 
-from common import (RUNS_DIR, evaluation_means, fail, final_return, load_sweep, make_folder, mean_std, script_presets,
-                    seconds_to_reach)
+from common import (RECORDS_DIR, RUNS_DIR, evaluation_means, fail, final_return, load_sweep, make_folder, mean_std,
+                    script_presets, seconds_to_reach)
 from plot import SOLVED, X_LABELS, draw, save
 
 
@@ -36,6 +36,8 @@ class Config:
     """what each sweep changed, for the table and the legends"""
     runs_root: str = RUNS_DIR
     """the folder that holds the sweeps (runs/ at the top of the repository)"""
+    records_root: str = RECORDS_DIR
+    """the sweeps' records (reproduce.py --records-root), read for seeds without a run folder under --runs-root"""
     output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "pipeline")
     """where table.md and the PNGs go"""
     smooth: int = 20
@@ -119,7 +121,7 @@ def figures(sweeps: list[dict], labels: list[str], config: Config) -> list[str]:
 def main(config: Config) -> list[str]:
     if len(config.sweeps) < 2 or len(config.labels) != len(config.sweeps):
         fail("compare.py", "--sweeps takes two names or more, and --labels one per sweep")
-    sweeps = [load_sweep(config.runs_root, name) for name in config.sweeps]
+    sweeps = [load_sweep(config.runs_root, name, config.records_root) for name in config.sweeps]
     if not shared(sweeps):
         fail("compare.py", f"the sweeps {' and '.join(config.sweeps)} have no finished preset in common")
     make_folder("compare.py", config.output, "--output")

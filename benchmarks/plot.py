@@ -24,8 +24,9 @@ import numpy as np
 import tyro
 
 from cleanrl_style.plumbing.runfolder import Run
-from common import (RUNS_DIR, SCRIPTS_DIR, evaluation_means, fail, final_return, iqm, iqm_interval, load_sweeps,
-                    make_folder, probability_of_improvement, script_presets, seconds_to_reach, trailing_mean)
+from common import (RECORDS_DIR, RUNS_DIR, SCRIPTS_DIR, evaluation_means, fail, final_return, iqm, iqm_interval,
+                    load_sweeps, make_folder, probability_of_improvement, script_presets, seconds_to_reach,
+                    trailing_mean)
 
 X_BY_SCRIPT = {"ddqn": "episode", "ppo": "steps", "ppo_continuous": "steps"}
 TITLES = {"ddqn": "DDQN", "ppo": "PPO", "ppo_continuous": "PPO (continuous)"}
@@ -39,6 +40,8 @@ class Config:
     """the sweeps' names, as given to reproduce.py (a preset found in two is taken from the first)"""
     runs_root: str = RUNS_DIR
     """the folder that holds the sweeps (runs/ at the top of the repository)"""
+    records_root: str = RECORDS_DIR
+    """the sweeps' records (reproduce.py --records-root), read for seeds without a run folder under --runs-root"""
     output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "report")
     """where the PNGs and the table go"""
     smooth: int = 20
@@ -270,9 +273,10 @@ def write_table(rows: list[dict], folder: str) -> list[str]:
 
 
 def main(config: Config) -> list[str]:
-    runs = load_sweeps(config.runs_root, config.sweeps)
+    runs = load_sweeps(config.runs_root, config.sweeps, config.records_root)
     if not runs:
-        fail("plot.py", f"no finished runs of {', '.join(config.sweeps)} under {config.runs_root}")
+        fail("plot.py", f"no finished runs of {', '.join(config.sweeps)} under {config.runs_root} "
+                        f"or in {config.records_root}")
     make_folder("plot.py", config.output, "--output")
     written = figures(runs, config) + aggregate_figures(runs, config) + write_table(table(runs, config), config.output)
     for path in written:

@@ -42,7 +42,9 @@ from typing import Callable, Literal
 import tyro
 
 from cleanrl_style.plumbing.runfolder import COMPLETED
-from common import RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, make_folder, parse_case, script_module, script_presets
+from cleanrl_style.plumbing.runfolder import read_run
+from common import (RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, make_folder, parse_case, record_path, script_module,
+                    script_presets, write_record)
 
 LOG_FILE = "log.txt"
 LOCK_FILE = "sweep.lock"
@@ -78,6 +80,9 @@ class Config:
     """the Ray cluster to join ('auto', 'ray://head:10001'); none starts Ray on this machine"""
     runs_root: str = RUNS_DIR
     """the folder that holds the sweeps (runs/ at the top of the repository)"""
+    records_root: str | None = None
+    """also keep each finished run's record (benchmarks/common.py) under <records-root>/<sweep>/, where a
+    run with a record counts as finished: the study's records are committed (benchmarks/results/records)"""
     extra: str = ""
     """flags for every run, as one string after '=': --extra='--total-timesteps 20000'"""
     eval_episodes: int = 10
@@ -96,6 +101,7 @@ class Job:
     job_dir: str
     argv: list[str]
     resume: str | None = None  # the run folder (under job_dir) of an interrupted run to resume
+    record: str | None = None  # where the finished run's record goes (--records-root)
 
     @property
     def name(self) -> str:
@@ -127,7 +133,9 @@ def plan(config: Config) -> list[Job]:
             job_dir = os.path.join(sweep_dir, script, preset, f"seed-{seed}")
             argv = [preset, "--seed", str(seed), "--torch-threads", "1", "--eval-episodes", str(config.eval_episodes),
                     *extra]
-            jobs.append(Job(script, preset, seed, job_dir, argv))
+            record = None if config.records_root is None else record_path(config.records_root, config.sweep, script,
+                                                                                           preset, seed)
+            jobs.append(Job(script, preset, seed, job_dir, argv, record=record))
     return jobs
 
 
@@ -167,6 +175,15 @@ def completed_runs(job_dir: str) -> list[str]:
     return sorted(os.path.dirname(p) for p in glob.glob(os.path.join(glob.escape(job_dir), "*", COMPLETED)))
 
 
+def finished(job: Job) -> bool:
+    """Whether the job has run to its end: a finished run folder, or its record. A finished run
+    without its record (a sweep run before --records-root was given) gets one now."""
+    runs = completed_runs(job.job_dir)
+    if runs and job.record is not None and not os.path.exists(job.record):
+        write_record(read_run(runs[-1]), job.record)
+    return bool(runs) or (job.record is not None and os.path.exists(job.record))
+
+
 _children: set[subprocess.Popen] = set()  # the runs in progress, to interrupt them on Ctrl-C
 PR_SET_PDEATHSIG = 1
 # after SIGTERM, how long the sweep waits for its runs to write their checkpoints before it kills
@@ -192,10 +209,15 @@ def die_with_the_sweep() -> Callable[[], None]:
 
 
 def lock_job(job: Job) -> int | None:
-    """Take the job folder's lock for this process (an open file that the kernel unlocks when the
-    process dies, however it dies); None where another live process holds it."""
-    os.makedirs(job.job_dir, exist_ok=True)
-    fd = os.open(os.path.join(job.job_dir, LOCK_FILE), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    """Take the job folder's lock for this process; None where another live process holds it."""
+    return lock_folder(job.job_dir, LOCK_FILE)
+
+
+def lock_folder(folder: str, name: str) -> int | None:
+    """Take the lock `name` in `folder` for this process (an open file that the kernel unlocks when
+    the process dies, however it dies); None where another live process holds it."""
+    os.makedirs(folder, exist_ok=True)
+    fd = os.open(os.path.join(folder, name), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -460,12 +482,12 @@ def sweep(config: Config, jobs: list[Job], make_backend: Callable[[Config], obje
     every job in exactly one of the lists."""
     locks, elsewhere = {}, []
     for job in jobs:
-        if completed_runs(job.job_dir):
+        if finished(job):
             continue
         fd = lock_job(job)
         if fd is None:
             elsewhere.append(job)
-        elif completed_runs(job.job_dir):  # another sweep finished it meanwhile
+        elif finished(job):  # another sweep finished it meanwhile
             os.close(fd)
         else:
             locks[job] = fd
@@ -512,7 +534,7 @@ def run_jobs(config: Config, jobs: list[Job], todo: list[Job], outcome: dict, lo
                 returncode, seconds = backend.result(future)
                 del running[job]
                 os.close(locks.pop(job))
-                if returncode == 0 and completed_runs(job.job_dir):
+                if returncode == 0 and finished(job):
                     outcome["ran"].append(job)
                     display.seconds.setdefault(f"{job.script}:{job.preset}", []).append(seconds)
                 else:

@@ -1,5 +1,7 @@
 """benchmarks/claims.py: the per-seed metrics and the verdict tests on hand-built runs."""
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -30,25 +32,75 @@ def test_metrics_on_hand_built_returns():
 
 
 @pytest.mark.parametrize("values, best, direction, verdict", [
-    ([1.0, 2.0, 3.0], [11.0, 12.0, 13.0], -1, "reproduced"),      # every resampled difference lies in [-12, -8]
-    ([1.0, 2.0, 3.0], [11.0, 12.0, 13.0], +1, "not reproduced"),
-    ([1.0, 5.0, 9.0], [2.0, 6.0, 10.0], -1, "inconclusive"),       # resampled differences from -9 to +7
-    ([1.0], [2.0], -1, "inconclusive"),                            # one seed: no spread to resample
+    ([1.0, 2.0, 3.0, 4.0], [11.0, 12.0, 13.0, 14.0], -1, "reproduced"),  # every resampled difference in [-13, -7]
+    ([1.0, 2.0, 3.0, 4.0], [11.0, 12.0, 13.0, 14.0], +1, "not reproduced"),
+    ([1.0, 5.0, 9.0, 13.0], [2.0, 6.0, 10.0, 14.0], -1, "inconclusive"),  # resampled differences from -13 to +11
+    ([1.0, 2.0, 3.0], [11.0, 12.0, 13.0, 14.0, 15.0], -1, "reproduced"),  # 3 against 5: p = 1/56 can be reached
 ])
 def test_against_best_needs_the_whole_interval_of_the_difference_on_one_side(values, best, direction, verdict):
     found, why = claims.against_best(values, best, direction, "metric")
     assert found == verdict
     assert why.startswith("metric: IQM ") and "95% interval" in why and "probability of improvement" in why
+    assert "too few seeds" not in why
+
+
+def exact_permutation_p(values: list[float], best: list[float]) -> float:
+    """One-sided p of 'values lie below best' by the exact permutation test of the difference of means,
+    every split of the pooled values enumerated."""
+    pooled, n = values + best, len(values)
+    observed = np.mean(values) - np.mean(best)
+    splits = [np.mean([pooled[i] for i in chosen]) - np.mean([pooled[i] for i in range(len(pooled)) if i not in chosen])
+              for chosen in itertools.combinations(range(len(pooled)), n)]
+    return float(np.mean(np.array(splits) <= observed + 1e-12))
+
+
+def exact_sign_flip_p(values: list[float]) -> float:
+    """One-sided p of 'values lie below 0' by the exact sign-flip test of their mean."""
+    flips = [np.mean(np.array(signs) * np.abs(values)) for signs in itertools.product([-1, 1], repeat=len(values))]
+    return float(np.mean(np.array(flips) <= np.mean(values) + 1e-12))
+
+
+@pytest.mark.parametrize("n, m", [(2, 2), (3, 3), (4, 4), (3, 5), (2, 6)])
+def test_the_smallest_p_is_the_exact_permutation_tests_when_every_seed_agrees(n, m):
+    values, best = [float(k) for k in range(n)], [100.0 + k for k in range(m)]  # every seed of one below the other's
+    assert claims.smallest_p(n, m) == pytest.approx(exact_permutation_p(values, best))
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 5, 6])
+def test_the_smallest_p_against_zero_is_the_exact_sign_flip_tests(n):
+    assert claims.smallest_p(n) == pytest.approx(exact_sign_flip_p([-1.0 - k for k in range(n)]))
+
+
+def test_the_seed_counts_a_difference_needs():
+    assert [claims.smallest_p(3, 3), claims.smallest_p(4, 4)] == pytest.approx([0.05, 1 / 70])
+    assert [n for n in range(1, 8) if claims.too_few_seeds(n, n) is None] == [4, 5, 6, 7]
+    assert claims.too_few_seeds(3, 5) is None and claims.too_few_seeds(3, 4) is not None
+    assert [n for n in range(1, 9) if claims.too_few_seeds(n) is None] == [6, 7, 8]
+
+
+def test_two_seeds_against_two_are_inconclusive_whatever_their_interval():
+    # the interval alone would decide: every resampled difference lies in [-12, -8]
+    assert common.difference_interval([1.0, 2.0], [11.0, 12.0])[1] < 0
+    verdict, why = claims.against_best([1.0, 2.0], [11.0, 12.0], -1, "metric")
+    assert verdict == "inconclusive"
+    assert why.endswith("; too few seeds: 2 against 2 seeds reach at best p = 0.167 in an exact test, above 0.025 "
+                        "(the interval alone: reproduced)")
+    assert claims.against_best([1.0], [2.0], -1, "metric")[0] == "inconclusive"  # one seed: nothing to resample
+    # five seeds against 0, all below it: the interval excludes 0, an exact test reaches only p = 1/32
+    verdict, why = claims.against_zero([-3.0, -2.0, -4.0, -5.0, -1.0], -1, "slope")
+    assert verdict == "inconclusive" and "(the interval alone: reproduced)" in why
+    assert claims.wider_spread([0.0, 30.0], [0.0, 10.0], "x")[0] == "inconclusive"
 
 
 def test_against_zero_range_and_spread():
-    assert claims.against_zero([-3.0, -2.0, -4.0], -1, "slope")[0] == "reproduced"
-    assert claims.against_zero([-1.0, 1.0, 0.5], -1, "slope")[0] == "inconclusive"
+    assert claims.against_zero([-3.0, -2.0, -4.0, -5.0, -1.0, -2.5], -1, "slope")[0] == "reproduced"
+    assert claims.against_zero([-3.0, -2.0, -4.0, -5.0, -1.0, -2.5], +1, "slope")[0] == "not reproduced"
+    assert claims.against_zero([-1.0, 1.0, 0.5, -2.0, 2.0, 0.1], -1, "slope")[0] == "inconclusive"
     assert claims.in_range(180.0, 170, 250, "peak")[0] == "reproduced"
     assert claims.in_range(-20.0, 170, 250, "peak") == ("not reproduced", "peak: -20.0 (the claim holds within [170, 250])")
-    assert claims.wider_spread([0.0, 30.0], [0.0, 10.0], "x")[0] == "reproduced"
-    assert claims.wider_spread([0.0, 10.0], [0.0, 12.0], "x")[0] == "inconclusive"
-    assert claims.wider_spread([0.0, 5.0], [0.0, 10.0], "x")[0] == "not reproduced"
+    assert claims.wider_spread([0.0, 30.0, 0.0, 30.0], [0.0, 10.0, 0.0, 10.0], "x")[0] == "reproduced"
+    assert claims.wider_spread([0.0, 10.0, 0.0, 10.0], [0.0, 12.0, 0.0, 12.0], "x")[0] == "inconclusive"
+    assert claims.wider_spread([0.0, 5.0, 0.0, 5.0], [0.0, 10.0, 0.0, 10.0], "x")[0] == "not reproduced"
 
 
 def test_never_reaches_is_inconclusive_when_the_best_does_not_reach_either():
@@ -59,17 +111,17 @@ def test_never_reaches_is_inconclusive_when_the_best_does_not_reach_either():
 
 
 def test_a_tight_spread_far_from_500_is_no_convergence():
-    flat_low = [run(np.full(500, 40.0) + i) for i in range(3)]          # no spread, never learned
-    noisy_top = [run(np.where(np.arange(500) % 2, 500.0, 300.0 + i)) for i in range(3)]
-    tight_top = [run(np.full(500, 495.0 + i)) for i in range(3)]
+    flat_low = [run(np.full(500, 40.0) + i) for i in range(4)]          # no spread, never learned
+    noisy_top = [run(np.where(np.arange(500) % 2, 500.0, 300.0 + i)) for i in range(4)]
+    tight_top = [run(np.full(500, 495.0 + i)) for i in range(4)]
     assert claims.converges_tightly(flat_low, noisy_top, 381, 500)[0] == "not reproduced"
     assert claims.converges_tightly(tight_top, noisy_top, 381, 500)[0] == "reproduced"
 
 
 def test_judge_marks_claims_without_runs_and_renders_every_claim():
-    runs = {("ddqn", "cartpole"): [run(np.full(500, 500.0)), run(np.full(500, 480.0))],
-            ("ddqn", "cartpole-buffer-500"): [run(np.r_[np.full(400, 500.0), np.full(100, 100.0)]),
-                                              run(np.r_[np.full(400, 500.0), np.full(100, 120.0)])]}
+    runs = {("ddqn", "cartpole"): [run(np.full(500, 500.0 - 10 * k)) for k in range(4)],
+            ("ddqn", "cartpole-buffer-500"): [run(np.r_[np.full(400, 500.0), np.full(100, 100.0 + 10 * k)])
+                                              for k in range(4)]}
     rows = claims.judge(claims.CLAIMS, runs)
     assert len(rows) == len(claims.CLAIMS)
     by_preset = {(r["preset"], r["claim"]): r["verdict"] for r in rows}
@@ -160,3 +212,16 @@ def test_probability_of_improvement_counts_ties_half():
     assert common.probability_of_improvement([1.0, 2.0], [1.0, 2.0]) == 0.5   # (0.5 + 0 + 1 + 0.5) / 4
     assert common.probability_of_improvement([2.0], [1.0, 2.0, 3.0]) == 0.5   # (1 + 0.5 + 0) / 3
     assert common.probability_of_improvement([0.0], [1.0]) == 0.0
+
+
+def test_the_study_time_sums_each_sweeps_runs_and_names_the_longest_presets():
+    def timed(seconds):
+        return Run(returns=np.zeros(1), steps=np.ones(1), seconds=np.zeros(1), summary={"seconds": seconds})
+
+    sweeps = {"a": {("ppo", "x"): [timed(600.0), timed(1200.0)], ("ppo", "y"): [timed(60.0)]},
+              "b": {("ddqn", "z"): [timed(7200.0)]}}
+    assert claims.study_time(sweeps)[3:] == [
+        "| sweep | runs | hours of runs | hours, 2 at a time | the longest presets (minutes a run) |", "|-|-|-|-|-|",
+        "| `a` | 3 | 0.5 | 0.3 | `ppo:x` 15, `ppo:y` 1 |",
+        "| `b` | 1 | 2.0 | 1.0 | `ddqn:z` 120 |",
+        "| all | 4 | 2.5 | 1.3 | |"]

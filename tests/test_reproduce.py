@@ -144,6 +144,68 @@ def test_a_local_sweep_runs_resumes_and_plots(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_sweep_keeps_records_that_stand_for_its_runs_once_they_are_gone(tmp_path):
+    config = tiny_config(tmp_path, records_root=str(tmp_path / "records"))
+    outcome = reproduce.sweep(config, reproduce.plan(config))
+    assert len(outcome["ran"]) == 4 and not outcome["failed"]
+    records = sorted(os.path.relpath(p, config.records_root) for p in glob.glob(f"{config.records_root}/**/*.npz",
+                                                                                 recursive=True))
+    assert records == sorted(f"tiny/ddqn/{preset}/seed-{seed}.npz" for preset in ("cartpole", "cartpole-buffer-500")
+                             for seed in (1, 2))
+    from_runs = common.load_sweep(config.runs_root, "tiny")
+    table_from_runs = plot.table(from_runs, plot.Config(sweeps=["tiny"], runs_root=config.runs_root))
+
+    shutil.rmtree(config.runs_root)  # as a fresh clone has it: the records alone
+    from_records = common.load_sweep(config.runs_root, "tiny", config.records_root)
+    assert from_records.keys() == from_runs.keys()
+    for key, runs in from_runs.items():
+        for run, record in zip(runs, from_records[key], strict=True):
+            np.testing.assert_array_equal(record.returns, run.returns)
+            np.testing.assert_array_equal(record.steps, run.steps)
+            np.testing.assert_allclose(record.seconds, run.seconds, rtol=1e-6)
+            assert record.summary == {k: v for k, v in run.summary.items() if k != "episode_seconds"}
+    config_records = plot.Config(sweeps=["tiny"], runs_root=config.runs_root, records_root=config.records_root)
+    assert plot.table(from_records, config_records) == table_from_runs
+    # a run with its record is finished: the sweep runs nothing and makes no run folder
+    outcome = reproduce.sweep(config, reproduce.plan(config))
+    assert not outcome["ran"] and len(outcome["skipped"]) == 4 and not glob.glob(f"{config.runs_root}/tiny/*/*/*/*/")
+
+
+def test_a_finished_run_gets_its_record_and_a_run_folder_is_read_before_a_record(tmp_path):
+    runs_root, records_root = str(tmp_path / "runs"), str(tmp_path / "records")
+    write_returns(f"{runs_root}/hand/ddqn/cartpole/seed-1/run", np.arange(5.0), np.arange(1, 6) * 10,
+                  episode_seconds=[0.5, 1.0, 1.5, 2.0, 2.5], eval_returns=[7.0])
+    config = reproduce.Config(sweep="hand", presets=["ddqn:cartpole"], seeds=2, runs_root=runs_root,
+                              records_root=records_root)
+    first, second = reproduce.plan(config)
+    # a finished run without a record (swept before --records-root) gets one; an unrun seed does not
+    assert reproduce.finished(first) and not reproduce.finished(second)
+    assert first.record == f"{records_root}/hand/ddqn/cartpole/seed-1.npz" and not os.path.exists(second.record)
+    record = common.read_record(first.record)
+    np.testing.assert_array_equal(record.returns, np.arange(5.0))
+    np.testing.assert_array_equal(record.seconds, [0.5, 1.0, 1.5, 2.0, 2.5])
+    assert record.summary == {"global_step": 50, "seconds": 12.5, "eval_returns": [7.0]}
+    # seed 2 only as a record, seed 1 as both: the run folder is read for seed 1
+    common.write_record(common.Run(np.full(3, 9.0), np.array([5, 10, 15]), np.zeros(3), {"seconds": 1.0}),
+                        common.record_path(records_root, "hand", "ddqn", "cartpole", 2))
+    common.write_record(common.Run(np.full(3, -1.0), np.array([5, 10, 15]), np.zeros(3), {}), first.record)
+    runs = common.load_sweep(runs_root, "hand", records_root)[("ddqn", "cartpole")]
+    assert [list(run.returns) for run in runs] == [[0.0, 1.0, 2.0, 3.0, 4.0], [9.0, 9.0, 9.0]]
+    assert list(common.load_sweep(runs_root, "hand")) == [("ddqn", "cartpole")]  # no records_root: the folder only
+
+
+def test_a_file_that_is_not_a_record_is_refused_without_running_it(tmp_path):
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, returns=np.array([object()], dtype=object), steps=np.zeros(1), seconds=np.zeros(1),
+             summary=np.array("{}"))
+    text = tmp_path / "text.npz"
+    text.write_text("not a record")
+    for path in (pickled, text, tmp_path / "missing.npz"):
+        with pytest.raises(ValueError, match=rf"^{re.escape(str(path))} is not a run record \("):
+            common.read_record(str(path))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_a_killed_run_is_resumed_from_its_checkpoint(tmp_path, backend):
     config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1, backend=backend,
