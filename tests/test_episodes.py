@@ -93,8 +93,13 @@ def test_a_ctrl_c_while_an_episode_is_logged_waits_until_it_is_counted_and_logge
 
     writer = InterruptingWriter()
     episodes = Episodes(1, writer, start_time=0.0, by_episode=True)
-    with pytest.raises(KeyboardInterrupt):
-        episodes.record(1.5, 3, 3, 1.0)
+    # Ctrl-C as an interactive shell delivers it, whatever this process inherited (a background job ignores it)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            episodes.record(1.5, 3, 3, 1.0)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # nothing left held
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     assert episodes.returns == [1.5] and episodes.steps == [3]
     assert writer.tags == ["charts/episodic_return", "charts/episodic_length", "charts/episodic_return_by_episode"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # nothing left held
