@@ -134,9 +134,14 @@ def decide(direction: int, low: float, high: float, too_few: str | None, why: st
     why; the interval's own verdict is then given beside it)."""
     signed = sorted((direction * low, direction * high))
     verdict = "reproduced" if signed[0] > 0 else "not reproduced" if signed[1] < 0 else "inconclusive"
+    return seed_rule(verdict, why, too_few, "the interval")
+
+
+def seed_rule(verdict: str, why: str, too_few: str | None, judge: str) -> tuple[str, str]:
+    """`verdict` where the seeds suffice; else inconclusive, with what `judge` alone would say."""
     if too_few is None:
         return verdict, why
-    aside = f" (the interval alone: {verdict})" if verdict != "inconclusive" else ""
+    aside = f" ({judge} alone: {verdict})" if verdict != "inconclusive" else ""
     return "inconclusive", f"{why}; {too_few}{aside}"
 
 
@@ -150,10 +155,7 @@ def wider_spread(values: list[float], best: list[float], what: str) -> tuple[str
     verdict = "reproduced" if ratio >= 1.5 else "not reproduced" if ratio <= 1 / 1.5 else "inconclusive"
     why = (f"std over seeds of {what}: {np.std(values):.1f} against the best setting's "
            f"{np.std(best):.1f} ({ratio:.2f}x; 1.5x or more reproduces, 1/1.5x or less refutes)")
-    too_few = too_few_seeds(len(values), len(best))
-    if too_few is None:
-        return verdict, why
-    return "inconclusive", f"{why}; {too_few}" + (f" (the ratio alone: {verdict})" if verdict != "inconclusive" else "")
+    return seed_rule(verdict, why, too_few_seeds(len(values), len(best)), "the ratio")
 
 
 # --- the claims --------------------------------------------------------------------------------

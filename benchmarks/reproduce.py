@@ -41,8 +41,7 @@ from typing import Callable, Literal
 
 import tyro
 
-from cleanrl_style.plumbing.runfolder import COMPLETED
-from cleanrl_style.plumbing.runfolder import read_run
+from cleanrl_style.plumbing.runfolder import COMPLETED, read_run
 from common import (RUNS_DIR, SCRIPTS, SCRIPTS_DIR, fail, make_folder, parse_case, record_path, script_module,
                     script_presets, write_record)
 
