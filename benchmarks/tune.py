@@ -29,8 +29,10 @@ cluster), and is judged by the IQM over seeds of the final evaluation return.
   (the IQM over seeds of the last 100 episodes' mean return, normalised and averaged as above),
   and Optuna's pruner (median or Hyperband) decides: a pruned trial's runs are not resumed, the
   others go on from their checkpoints. A resumed run continues exactly where it stopped.
-- The sampler (TPE) is seeded (--sampler-seed): a study whose trials run one at a time is
-  repeatable on one machine; trials that run side by side finish in an order that depends on timing.
+- The sampler (TPE) is seeded (--sampler-seed, and the number of trials the study holds when an
+  invocation starts, so that a continued study does not draw its first flags again): a study whose
+  trials run one at a time, stopped and continued at the same trials, is repeatable on one
+  machine; trials that run side by side finish in an order that depends on timing.
 - The report (at the end, and with --report at any time) goes to --output: report.md (the best
   trial's flags as a command line per preset and as a preset entry, the parameters' importances),
   table.md (every trial), and optimization_history.png, param_importances.png and
@@ -405,9 +407,18 @@ def open_study(config: Config, create: bool = True):
               "hyperband": lambda: optuna.pruners.HyperbandPruner(min_resource=1, max_resource=len(config.prune_at) + 1),
               "none": optuna.pruners.NopPruner}[config.pruner]()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    return optuna.create_study(study_name=config.study, storage=f"sqlite:///{os.path.abspath(storage)}",
-                               sampler=optuna.samplers.TPESampler(seed=config.sampler_seed), pruner=pruner,
-                               direction="maximize", load_if_exists=True)
+    study = optuna.create_study(study_name=config.study, storage=f"sqlite:///{os.path.abspath(storage)}",
+                                pruner=pruner, direction="maximize", load_if_exists=True)
+    study.sampler = optuna.samplers.TPESampler(seed=sampler_seed(config.sampler_seed, len(study.trials)))
+    return study
+
+
+def sampler_seed(seed: int, trials_so_far: int) -> int:
+    """The sampler's seed for an invocation that finds `trials_so_far` trials in the study. The seed
+    alone would replay the first invocation's random draws in every continued one, sampling its
+    first trials' flags again; seeded by the study's length too, a continued study draws anew
+    and a study stopped at the same trials draws the same again."""
+    return seed + 1_000_003 * trials_so_far
 
 
 # what a study keeps: continuing it with other values would compare trials that ran differently

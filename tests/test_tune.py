@@ -142,6 +142,25 @@ def test_a_study_keeps_its_settings(tmp_path):
         tune.keep_settings(study, config(tmp_path, seeds=3), ["ent-coef=float:0:0.1"])
 
 
+def test_a_continued_study_draws_new_flags_and_the_same_ones_again_from_the_same_trials(tmp_path):
+    dimensions = tune.check_space(["ent-coef=float:0:0.1", "gamma=cat:0.99,0.999"], [("ppo", "cartpole")], [])
+
+    def draw(study_config, trials_to_finish: int) -> list[dict]:
+        """Open the study as an invocation of the tuner does, ask one trial per finished trial wanted."""
+        drawn = []
+        for _ in range(trials_to_finish):
+            study = tune.open_study(study_config)  # each trial a new invocation, as after a kill
+            trial = study.ask()
+            drawn.append(tune.sample(trial, dimensions))
+            study.tell(trial, 1.0)
+        return drawn
+
+    first, again = draw(config(tmp_path / "a"), 3), draw(config(tmp_path / "b"), 3)
+    assert first == again  # the same study stopped at the same trials draws the same flags
+    assert len({tuple(values.items()) for values in first}) == 3  # and no trial repeats an earlier one
+    assert tune.sampler_seed(0, 0) == 0 and tune.sampler_seed(0, 1) != tune.sampler_seed(0, 0)
+
+
 # --- studies end to end ------------------------------------------------------------------------
 
 
