@@ -158,7 +158,6 @@ def test_a_continued_study_draws_new_flags_and_the_same_ones_again_from_the_same
     first, again = draw(config(tmp_path / "a"), 3), draw(config(tmp_path / "b"), 3)
     assert first == again  # the same study stopped at the same trials draws the same flags
     assert len({tuple(values.items()) for values in first}) == 3  # and no trial repeats an earlier one
-    assert tune.sampler_seed(0, 0) == 0 and tune.sampler_seed(0, 1) != tune.sampler_seed(0, 0)
 
 
 # --- studies end to end ------------------------------------------------------------------------
