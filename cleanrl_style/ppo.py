@@ -132,6 +132,16 @@ PRESETS: dict[str, Preset] = named("ppo", {
              gae_lambda=0.95, norm_adv=True, bootstrap_truncated=True, max_grad_norm=0.5, norm_reward=True,
              pipeline=True),
         **BEYOND),
+    # the values as the study drew them, which its confirmation runs on seeds 1-5 used
+    "lunarlander-fast-tuned": Preset(
+        "beyond the report: lunarlander-fast with the flags of trial 18 of the study ppo-lunarlander-fast "
+        "(gamma 0.995, lambda 0.968, clip 0.288, 9 epochs, a slower actor, a faster critic, less entropy bonus)",
+        Args(num_envs=8, max_episode_steps=1000, update_timesteps=2048, update_epochs=9, num_minibatches=8,
+             gae_lambda=0.9683342359948016, norm_adv=True, bootstrap_truncated=True, max_grad_norm=0.5,
+             norm_reward=True, pipeline=True, actor_learning_rate=0.00019804803930474982,
+             critic_learning_rate=0.003903855228429188, ent_coef=0.00157233832666542, gamma=0.995,
+             clip_coef=0.28798965975701984),
+        **BEYOND),
 })
 SCRIPT = Script("ppo.py", "PPO, discrete actions", Args, PRESETS, default_preset="lunarlander",
                 action_space=gym.spaces.Discrete,

@@ -343,9 +343,10 @@ def test_report_presets_parse_to_the_reports_values(ppo, preset):
 
 
 def test_every_preset_is_known_and_valid(ppo):
-    assert set(ppo.PRESETS) == set(REPORT_PRESETS) | {"lunarlander-fast"}
+    assert set(ppo.PRESETS) == set(REPORT_PRESETS) | {"lunarlander-fast", "lunarlander-fast-tuned"}
     assert_presets_are_valid(ppo, "ppo")
-    assert {name for name, preset in ppo.PRESETS.items() if not preset.from_report} == {"cartpole", "lunarlander-fast"}
+    assert {name for name, preset in ppo.PRESETS.items() if not preset.from_report} == {"cartpole", "lunarlander-fast",
+                                                                                     "lunarlander-fast-tuned"}
     assert "300" in ppo.PRESETS["lunarlander"].description and "900" in ppo.PRESETS["lunarlander"].description
 
 

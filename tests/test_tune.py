@@ -2,7 +2,9 @@
 studies of a short CartPole run end to end: continued after a kill, a learning rate of 0 pruned,
 the report's command line run."""
 
+import dataclasses
 import glob
+import importlib
 import json
 import math
 import os
@@ -131,6 +133,23 @@ def test_the_best_trial_becomes_a_preset_entry():
                      "    Args(env_id='CartPole-v1', total_timesteps=200000, max_episode_steps=500, "
                      "actor_learning_rate=0.002, norm_adv=True),\n"
                      "    **BEYOND),")
+
+
+# (script, tuned preset, the preset it tunes, study, trial): each adopted after its confirmation on seeds 1-5
+TUNED_PRESETS = [("ppo", "lunarlander-fast-tuned", "lunarlander-fast", "ppo-lunarlander-fast", 18)]
+
+
+@pytest.mark.parametrize("script, tuned, preset, study_name, number", TUNED_PRESETS, ids=[t[1] for t in TUNED_PRESETS])
+def test_a_tuned_preset_is_its_preset_with_the_flags_of_its_studys_trial(script, tuned, preset, study_name, number):
+    folder = os.path.join(ROOT, "benchmarks", "results", "tuning", study_name)
+    study = optuna.load_study(study_name=study_name, storage=f"sqlite:///{os.path.join(folder, tune.STUDY_FILE)}")
+    trial = study.trials[number]
+    assert trial.state == TrialState.COMPLETE
+    dimensions = tune.check_space(tune.read_space_file(os.path.join(folder, "space.txt")), [(script, preset)], [])
+    module = importlib.import_module(f"cleanrl_style.{script}")
+    drawn, _ = module.cli([preset, *tune.trial_argv(dimensions, trial.params)])
+    adopted, _ = module.cli([tuned])
+    assert dataclasses.replace(adopted, exp_name=drawn.exp_name) == drawn
 
 
 @pytest.mark.slow
