@@ -1,6 +1,7 @@
 """The twenty-seed measurements behind the learning tests' bars (tests/test_ddqn.py, tests/test_ppo.py).
 
     python benchmarks/learning_bars.py          # runs what is not finished yet (resumable), then writes the table
+    python benchmarks/learning_bars.py --cases ddqn:cartpole-fast   # one case; the others keep their rows
 
 A learning test trains one seed and must pass for a correct implementation on any machine. Another
 CPU or BLAS build rounds near-equal values differently, a greedy argmax then picks the other action,
@@ -45,7 +46,7 @@ class Case:
 
 
 CASES = (
-    Case("learning-bars-ddqn", "ddqn:cartpole"),
+    Case("learning-bars-ddqn-fast", "ddqn:cartpole-fast"),
     Case("learning-bars-ppo", "ppo:cartpole", "--total-timesteps 100000"),
 )
 
@@ -60,6 +61,8 @@ class Config:
     """the folder that holds the sweeps"""
     output: str = os.path.join(RESULTS, "learning_bars")
     """path prefix of the .md and .json written"""
+    cases: tuple[str, ...] = ()
+    """the cases (script:preset) to run; the others keep what <output>.json holds for them (default: all)"""
 
 
 def seed_statistics(returns: np.ndarray, steps: np.ndarray) -> dict:
@@ -107,7 +110,20 @@ def table(case: Case, statistics: dict) -> str:
 
 
 def main(config: Config) -> None:
-    measured = {case.preset: {"extra": case.extra, "seeds": measure(config, case)} for case in CASES}
+    unknown = set(config.cases) - {case.preset for case in CASES}
+    if unknown:
+        raise SystemExit(f"learning_bars.py: error: --cases takes {', '.join(c.preset for c in CASES)}; "
+                         f"not {', '.join(sorted(unknown))}")
+    kept = {}
+    if config.cases and os.path.exists(config.output + ".json"):
+        with open(config.output + ".json") as f:
+            kept = json.load(f)
+    to_run = [case for case in CASES if not config.cases or case.preset in config.cases]
+    for case in CASES:  # before any run
+        if case not in to_run and case.preset not in kept:
+            raise SystemExit(f"learning_bars.py: error: {config.output}.json has no {case.preset}: run it too")
+    measured = {case.preset: {"extra": case.extra, "seeds": measure(config, case)} if case in to_run
+                else kept[case.preset] for case in CASES}
     sections = [table(case, measured[case.preset]["seeds"]) for case in CASES]
     header = (f"# The learning tests' bars, measured on seeds 1-{config.seeds}\n\n"
               "Written by `benchmarks/learning_bars.py`; each test's bar lies below the lowest row here.\n")

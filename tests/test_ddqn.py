@@ -717,9 +717,10 @@ def test_an_infinite_reward_stops_a_pipelined_run_and_exits_1_from_the_shell(tmp
 
 
 # A seed takes another trajectory on another CPU or BLAS build (near-equal Q-values, another
-# argmax), and the report's setting forgets after it learns (its own figure dips): on seeds 1-20
-# the last-100 mean ran from 167.2 to 500.0, so it decides nothing. Those seeds' best 100-episode
-# means were all 500.0 and 133 to 337 of their 500 episodes reached the 500-step limit
+# argmax), and DDQN forgets after it learns (the report's own figure dips): on seeds 1-20 of
+# cartpole-fast (150k steps over 8 envs) the last-100 mean ran from 224.8 to 500.0, so it decides
+# nothing. Those seeds' best 100-episode means ran from 480.5 to 500.0 and 120 to 254 of their
+# episodes reached the 500-step limit
 # (benchmarks/results/learning_bars.md), so the bars sit at 60% and a fifth of the lowest, room
 # for another machine's trajectories. Random play averages about 22 and never reaches 500.
 CARTPOLE_BEST_MEAN_BAR = 300
@@ -727,11 +728,11 @@ CARTPOLE_FULL_EPISODES_BAR = 25
 
 
 def test_cartpole_bars_lie_below_every_measured_seed():
-    assert_bars_below_every_measured_seed("ddqn:cartpole", CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
+    assert_bars_below_every_measured_seed("ddqn:cartpole-fast", CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
 
 
 @pytest.mark.slow
-def test_cartpole_preset_learns(ddqn, tmp_path, learning_seed):
-    summary = ddqn.main(*ddqn.cli(["cartpole", "--seed", str(learning_seed), "--runs-dir", str(tmp_path)]))
-    assert summary["episodes"] == 500
+def test_cartpole_fast_preset_learns(ddqn, tmp_path, learning_seed):
+    summary = ddqn.main(*ddqn.cli(["cartpole-fast", "--seed", str(learning_seed), "--runs-dir", str(tmp_path)]))
+    assert summary["global_step"] >= 150_000
     assert_cartpole_learned(summary, CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
