@@ -19,6 +19,7 @@ algorithm (checkpoints, logging, the command line, processes) comes from cleanrl
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import sys
 import time
@@ -110,6 +111,10 @@ class Args(RunFlags):
     """divide rewards by the running std of the discounted return, clipped to +/-10 (beyond the report)"""
 
 
+LUNARLANDER_FAST = Args(num_envs=8, max_episode_steps=1000, update_timesteps=2048, update_epochs=10, num_minibatches=8,
+                        gae_lambda=0.95, norm_adv=True, bootstrap_truncated=True, max_grad_norm=0.5, norm_reward=True,
+                        pipeline=True)
+
 PRESETS: dict[str, Preset] = named("ppo", {
     "lunarlander": Preset(
         "report's best LunarLander setting, K=30, update every 900 steps (the report also says 300 once), "
@@ -128,19 +133,14 @@ PRESETS: dict[str, Preset] = named("ppo", {
                        Args(env_id="CartPole-v1", max_episode_steps=500, total_timesteps=200_000), **BEYOND),
     "lunarlander-fast": Preset(
         "beyond the report: 8 envs, GAE, 8 minibatches x 10 epochs, bootstrapped cuts, normalised rewards, pipelined",
-        Args(num_envs=8, max_episode_steps=1000, update_timesteps=2048, update_epochs=10, num_minibatches=8,
-             gae_lambda=0.95, norm_adv=True, bootstrap_truncated=True, max_grad_norm=0.5, norm_reward=True,
-             pipeline=True),
-        **BEYOND),
+        LUNARLANDER_FAST, **BEYOND),
     # the values as the study drew them, which its confirmation runs on seeds 1-5 used
     "lunarlander-fast-tuned": Preset(
         "beyond the report: lunarlander-fast with the flags of trial 18 of the study ppo-lunarlander-fast "
         "(gamma 0.995, lambda 0.968, clip 0.288, 9 epochs, a slower actor, a faster critic, less entropy bonus)",
-        Args(num_envs=8, max_episode_steps=1000, update_timesteps=2048, update_epochs=9, num_minibatches=8,
-             gae_lambda=0.9683342359948016, norm_adv=True, bootstrap_truncated=True, max_grad_norm=0.5,
-             norm_reward=True, pipeline=True, actor_learning_rate=0.00019804803930474982,
-             critic_learning_rate=0.003903855228429188, ent_coef=0.00157233832666542, gamma=0.995,
-             clip_coef=0.28798965975701984),
+        dataclasses.replace(LUNARLANDER_FAST, update_epochs=9, gae_lambda=0.9683342359948016,
+                            actor_learning_rate=0.00019804803930474982, critic_learning_rate=0.003903855228429188,
+                            ent_coef=0.00157233832666542, gamma=0.995, clip_coef=0.28798965975701984),
         **BEYOND),
 })
 SCRIPT = Script("ppo.py", "PPO, discrete actions", Args, PRESETS, default_preset="lunarlander",
