@@ -70,7 +70,9 @@ class Config:
     fast: bool = False
     """also run the -fast presets (plot.py draws them beside the report's)"""
     seeds: int = 5
-    """each preset runs with seeds 1..seeds"""
+    """each preset runs this many seeds, from --first-seed on"""
+    first_seed: int = 1
+    """the first seed: 1 for the study, 1001 on for a tune.py study's finalists on more of its own seeds"""
     workers: int = os.cpu_count() or 1
     """runs at a time on the local backend (each with one torch thread)"""
     backend: Literal["local", "ray"] = "local"
@@ -111,6 +113,8 @@ def plan(config: Config) -> list[Job]:
     """The sweep's jobs, in order; raises ValueError on an unknown script, preset or flag."""
     if config.seeds < 1:
         raise ValueError(f"--seeds must be at least 1, got {config.seeds}")
+    if config.first_seed < 0:
+        raise ValueError(f"--first-seed cannot be negative, got {config.first_seed}")
     if config.workers < 1:
         raise ValueError(f"--workers must be at least 1, got {config.workers}")
     if config.eval_episodes < 0:
@@ -128,7 +132,7 @@ def plan(config: Config) -> list[Job]:
         if preset not in modules[script].PRESETS:
             raise ValueError(f"{script}.py has no preset '{preset}'; it has: {', '.join(modules[script].PRESETS)}")
         check_flags(modules[script], script, preset, extra)
-        for seed in range(1, config.seeds + 1):
+        for seed in range(config.first_seed, config.first_seed + config.seeds):
             job_dir = os.path.join(sweep_dir, script, preset, f"seed-{seed}")
             argv = [preset, "--seed", str(seed), "--torch-threads", "1", "--eval-episodes", str(config.eval_episodes),
                     *extra]

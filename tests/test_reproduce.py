@@ -58,12 +58,17 @@ def test_plan_gives_each_seed_its_folder_and_flags(tmp_path):
     assert jobs[1].job_dir == os.path.join(str(tmp_path / "runs"), "tiny", "ddqn", "cartpole", "seed-2")
     assert jobs[1].argv == ["cartpole", "--seed", "2", "--torch-threads", "1", "--eval-episodes", "2",
                             "--total-timesteps", "300"]
+    # a study's finalists run on more of its own seeds, apart from the study's 1-5 (and the record's name follows)
+    later = reproduce.plan(tiny_config(tmp_path, presets=["ddqn:cartpole"], first_seed=1004, records_root="r"))
+    assert [job.seed for job in later] == [1004, 1005] and later[0].argv[1:3] == ["--seed", "1004"]
+    assert later[1].job_dir.endswith(os.path.join("cartpole", "seed-1005")) and later[1].record.endswith("seed-1005.npz")
 
 
 @pytest.mark.parametrize("changes, message", [
     (dict(presets=["ddqn:no-such-preset"]), "ddqn.py has no preset 'no-such-preset'"),
     (dict(presets=["dqn:cartpole"]), "is not script:preset"),
     (dict(seeds=0), "--seeds must be at least 1"),
+    (dict(first_seed=-1), "--first-seed cannot be negative"),
     (dict(eval_episodes=-1), "--eval-episodes cannot be negative"),
     (dict(extra="--buffer-size 0"), "rejects --extra='--buffer-size 0'"),
 ])
