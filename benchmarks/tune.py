@@ -28,7 +28,10 @@ cluster), and is judged by the IQM over seeds of the final evaluation return.
   --pause-at-step, which writes a checkpoint there), the trial reports its intermediate value
   (the IQM over seeds of the last 100 episodes' mean return, normalised and averaged as above),
   and Optuna's pruner (median or Hyperband) decides: a pruned trial's runs are not resumed, the
-  others go on from their checkpoints. A resumed run continues exactly where it stopped.
+  others go on from their checkpoints. A resumed run continues exactly where it stopped. With
+  --prune-from F the median pruner leaves alone the stages before F (rl-baselines3-zoo waits a
+  third of the evaluations): a run that starts slowly can still end best. Each trial keeps the
+  pruner it ran under, and the report lists them.
 - The sampler (TPE) is seeded (--sampler-seed, and the number of trials the study holds when an
   invocation starts, so that a continued study does not draw its first flags again): a study whose
   trials run one at a time, stopped and continued at the same trials, is repeatable on one
@@ -99,6 +102,8 @@ class Config:
     """fractions of a run's --total-timesteps where its trial reports an intermediate value to the pruner"""
     startup_trials: int = 5
     """the median pruner prunes nothing until this many trials have finished"""
+    prune_from: float = 0.0
+    """the median pruner prunes no trial at a --prune-at fraction below this (its value is still reported)"""
     sampler_seed: int = 0
     """seed of the TPE sampler"""
     score_ranges: list[str] = field(default_factory=list)
@@ -403,7 +408,9 @@ def open_study(config: Config, create: bool = True):
     if not create and not os.path.exists(storage):
         raise ValueError(f"no study '{config.study}' at {storage}")
     os.makedirs(os.path.dirname(os.path.abspath(storage)), exist_ok=True)
-    pruner = {"median": lambda: optuna.pruners.MedianPruner(n_startup_trials=config.startup_trials, n_warmup_steps=0),
+    warmup = sum(fraction < config.prune_from for fraction in config.prune_at)  # reports before pruning starts
+    pruner = {"median": lambda: optuna.pruners.MedianPruner(n_startup_trials=config.startup_trials,
+                                                            n_warmup_steps=warmup),
               "hyperband": lambda: optuna.pruners.HyperbandPruner(min_resource=1, max_resource=len(config.prune_at) + 1),
               "none": optuna.pruners.NopPruner}[config.pruner]()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -411,6 +418,33 @@ def open_study(config: Config, create: bool = True):
                                 pruner=pruner, direction="maximize", load_if_exists=True)
     study.sampler = optuna.samplers.TPESampler(seed=sampler_seed(config.sampler_seed, len(study.trials)))
     return study
+
+
+def pruner_label(config: Config) -> str:
+    """How the trials an invocation starts are pruned, kept with each trial: the pruner is not one of
+    a study's settings (a complete trial ran the same whatever pruned the others), so it may change."""
+    if config.pruner == "median" and config.prune_from > 0:
+        return f"median from {config.prune_from:g}"
+    return config.pruner
+
+
+def pruners_by_trial(trials) -> list[tuple[str, str]]:
+    """Each pruner label with the trial numbers it pruned, as spans: [("median", "0-19"), ...]."""
+    numbers: dict[str, list[int]] = {}
+    for trial in trials:
+        numbers.setdefault(trial.user_attrs.get("pruner", "not recorded"), []).append(trial.number)
+    return [(label, number_spans(sorted(found))) for label, found in numbers.items()]
+
+
+def number_spans(numbers: list[int]) -> str:
+    """[0, 1, 2, 5, 7, 8] -> '0-2, 5, 7-8'."""
+    spans, start = [], 0
+    for i in range(1, len(numbers) + 1):
+        if i == len(numbers) or numbers[i] != numbers[i - 1] + 1:
+            first, last = numbers[start], numbers[i - 1]
+            spans.append(f"{first}" if first == last else f"{first}-{last}")
+            start = i
+    return ", ".join(spans)
 
 
 def sampler_seed(seed: int, trials_so_far: int) -> int:
@@ -487,6 +521,7 @@ class Tuner:
 
     def new_trial(self) -> TrialRuns:
         trial = self.study.ask()
+        trial.set_user_attr("pruner", pruner_label(self.config))
         values = sample(trial, self.dimensions)
         print(f"trial {trial.number}: {shlex.join(trial_argv(self.dimensions, values))}", flush=True)
         return self.start(trial, values)
@@ -681,6 +716,7 @@ def write_report(config: Config, study, cases: list[tuple[str, str]],
               f"from {kept.get('first_seed', config.first_seed)}, objective {config.objective}, extra flags "
               f"`{kept.get('extra', config.extra)}`, pruned at {kept.get('prune_at', config.prune_at)} of the steps; "
               f"the space:", ""] + [f"- `{entry}`" for entry in kept.get("space", [])] + [""]
+    report += ["Pruners, by trial: " + "; ".join(f"{label}: {spans}" for label, spans in pruners_by_trial(trials)) + ".", ""]
     if finished:
         best = study.best_trial
         flags = [arg for name in params if name in best.params
@@ -772,6 +808,10 @@ def checked(config: Config) -> tuple[list[tuple[str, str]], list[Dimension]]:
             raise ValueError(f"--{name} must be at least 1, got {getattr(config, name)}")
     if not all(0 < f < 1 for f in config.prune_at) or sorted(set(config.prune_at)) != list(config.prune_at):
         raise ValueError(f"--prune-at takes increasing fractions between 0 and 1, got {config.prune_at}")
+    if not 0 <= config.prune_from < 1:
+        raise ValueError(f"--prune-from takes a fraction from 0 to below 1, got {config.prune_from:g}")
+    if config.prune_from > 0 and config.pruner != "median":
+        raise ValueError(f"--prune-from is the median pruner's; --pruner {config.pruner} does not take it")
     if config.objective == "eval" and config.eval_episodes < 1:
         raise ValueError("--objective eval needs --eval-episodes of at least 1")
     extra = shlex.split(config.extra)

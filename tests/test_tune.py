@@ -77,6 +77,8 @@ BAD_INPUTS = [
     (dict(prune_at=[0.5, 0.25]), "--prune-at takes increasing fractions between 0 and 1"),
     (dict(extra="--num-envs 0"), "ppo.py cartpole refuses --extra='--num-envs 0' ("),
     (dict(eval_episodes=0), "--objective eval needs --eval-episodes of at least 1"),
+    (dict(prune_from=1.0), "--prune-from takes a fraction from 0 to below 1, got 1"),
+    (dict(prune_from=0.5, pruner="hyperband"), "--prune-from is the median pruner's; --pruner hyperband does not"),
     (dict(score_ranges=["CartPole-v1=5:1"]), "--score-ranges CartPole-v1=5:1: LOW must be below HIGH"),
 ]
 
@@ -177,6 +179,41 @@ def test_a_continued_study_draws_new_flags_and_the_same_ones_again_from_the_same
     first, again = draw(config(tmp_path / "a"), 3), draw(config(tmp_path / "b"), 3)
     assert first == again  # the same study stopped at the same trials draws the same flags
     assert len({tuple(values.items()) for values in first}) == 3  # and no trial repeats an earlier one
+
+
+@pytest.mark.parametrize("prune_from, pruned_at", [(0.0, [0, 1, 2]), (0.5, [1, 2]), (0.75, [2]), (0.8, [])])
+def test_the_median_pruner_prunes_from_its_fraction_on(tmp_path, prune_from, pruned_at):
+    """Three finished trials reported 0, 10, 20 at each of the stages 0.25, 0.5 and 0.75; a trial
+    that reports -1 at a stage is pruned there only where the stage is at --prune-from or later."""
+    study = tune.open_study(config(tmp_path, prune_at=[0.25, 0.5, 0.75], prune_from=prune_from, startup_trials=3))
+    for value in (0.0, 10.0, 20.0):
+        trial = study.ask()
+        for stage in range(3):
+            trial.report(value, stage)
+        study.tell(trial, value)
+    pruned = []
+    for stage in range(3):
+        trial = study.ask()
+        trial.report(-1.0, stage)
+        if trial.should_prune():
+            pruned.append(stage)
+        study.tell(trial, state=TrialState.PRUNED)
+    assert pruned == pruned_at
+
+
+def test_each_trial_keeps_its_pruner_and_the_report_lists_them_by_trial(tmp_path):
+    assert [tune.pruner_label(config(tmp_path, **c)) for c in
+            (dict(), dict(prune_from=0.75), dict(pruner="hyperband"), dict(pruner="none"))] == \
+        ["median", "median from 0.75", "hyperband", "none"]
+    study = tune.open_study(config(tmp_path))
+    for label in (None, None, "median", "median", "median from 0.75", "median", "median from 0.75"):
+        trial = study.ask()
+        if label:
+            trial.set_user_attr("pruner", label)
+        study.tell(trial, 1.0)
+    assert tune.pruners_by_trial(study.get_trials()) == [
+        ("not recorded", "0-1"), ("median", "2-3, 5"), ("median from 0.75", "4, 6")]
+    assert tune.number_spans([3]) == "3" and tune.number_spans([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
 
 
 # --- studies end to end ------------------------------------------------------------------------
