@@ -703,7 +703,9 @@ def write_report(config: Config, study, cases: list[tuple[str, str]],
                      + f" | {'' if seconds is None else f'{seconds:.0f}'} |")
     written = [os.path.join(folder, "table.md")]
     with open(written[0], "w") as f:
-        f.write(f"# Study {config.study}: its trials\n\n" + "\n".join(lines) + "\n")
+        f.write(f"# Study {config.study}: its trials\n\n" + "\n".join(lines) + "\n\n"
+                "seconds: wall time from a trial's start to its end; a trial that one invocation cut off and a "
+                "later one continued counts the time between them.\n")
 
     counts = {state: sum(t.state == state for t in trials) for state in TrialState}
     hours, invocations = study.user_attrs.get("seconds", 0.0) / 3600, study.user_attrs.get("invocations", 0)

@@ -270,7 +270,9 @@ def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp
     assert f"Best: trial {best.number}, eval {best.value:.2f}" in report and "Importances (PED-ANOVA):" in report
     (line,) = [line for line in report.splitlines() if line.startswith("python cleanrl_style/ppo.py")]
     assert line.endswith(f"cartpole --total-timesteps 3600 --actor-learning-rate {best.params['actor-learning-rate']}")
-    assert len(open(os.path.join(out, "table.md")).read().splitlines()) == 2 + 2 + 2  # title, blank, header, rule, rows
+    rows = [line for line in open(os.path.join(out, "table.md")).read().splitlines() if line.startswith("| ")]
+    assert len(rows) == 1 + 2  # the header and a row a trial
+    assert "Pruners, by trial: median: 0-1." in report  # each trial kept the pruner it ran under
     # the report's command line runs as it stands (a shorter budget for the test)
     ran = subprocess.run([sys.executable, *line.split()[1:], "--total-timesteps", "300", "--runs-dir",
                           str(tmp_path / "best")], capture_output=True, text=True, cwd=ROOT, timeout=300)
