@@ -735,6 +735,7 @@ def write_report(config: Config, study, cases: list[tuple[str, str]],
             report += ["Importances (PED-ANOVA):", ""] + [f"- `{name}`: {value:.2f}" for name, value in importances.items()]
         except (RuntimeError, ValueError) as error:
             report += [f"Importances: not yet ({error})"]
+        report += stage_agreement(finished, kept.get("prune_at", config.prune_at))
     else:
         report += ["No trial has finished yet."]
     written.append(os.path.join(folder, "report.md"))
@@ -742,6 +743,33 @@ def write_report(config: Config, study, cases: list[tuple[str, str]],
         f.write("\n".join(report) + "\n")
     written += write_figures(study, folder, len(finished))
     return written
+
+
+def stage_agreement(finished, prune_at: list[float]) -> list[str]:
+    """How well each stage's value foretells the final one over the complete trials (Spearman's
+    rank correlation): a stage whose ranking does not hold is one to prune from later (--prune-from)."""
+    lines = []
+    for stage, fraction in enumerate(prune_at):
+        pairs = [(t.intermediate_values[stage], t.value) for t in finished if stage in t.intermediate_values]
+        if len(pairs) >= 3:
+            lines.append(f"- at {fraction:g} of the steps: {spearman(*zip(*pairs)):.2f} over {len(pairs)} trials")
+    return ["", "Each stage's value against the final one (Spearman's rank correlation, complete trials):", "",
+            *lines] if lines else []
+
+
+def spearman(xs, ys) -> float:
+    """Spearman's rank correlation: Pearson's of the ranks, tied values sharing their mean rank."""
+    def ranks(values):
+        values = np.asarray(values, dtype=float)
+        order = np.argsort(values, kind="stable")
+        ranked = np.empty(len(values))
+        ranked[order] = np.arange(len(values), dtype=float)
+        for value in np.unique(values):  # ties: the mean of their ranks
+            ranked[values == value] = ranked[values == value].mean()
+        return ranked
+    rx, ry = ranks(xs) - ranks(xs).mean(), ranks(ys) - ranks(ys).mean()
+    spread = math.sqrt(float((rx ** 2).sum() * (ry ** 2).sum()))
+    return float((rx * ry).sum() / spread) if spread else float("nan")
 
 
 def importance_evaluator():

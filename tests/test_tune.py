@@ -216,6 +216,27 @@ def test_each_trial_keeps_its_pruner_and_the_report_lists_them_by_trial(tmp_path
     assert tune.number_spans([3]) == "3" and tune.number_spans([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
 
 
+def test_spearman_is_pearsons_correlation_of_the_ranks():
+    assert tune.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert tune.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ranks 0 1 2 3 against 0 2 1 3: 1 - 6 * (0 + 1 + 1 + 0) / (4 * 15)
+    assert tune.spearman([5, 6, 7, 8], [1, 9, 3, 20]) == pytest.approx(0.8)
+    # a tie shares its mean rank: ranks 0 1.5 1.5 3 against 0 1 2 3, centred -1.5 0 0 1.5 and -1.5 -0.5 0.5 1.5
+    assert tune.spearman([1, 2, 2, 3], [1, 2, 3, 4]) == pytest.approx(4.5 / math.sqrt(4.5 * 5))
+    assert math.isnan(tune.spearman([1, 1, 1], [1, 2, 3]))
+
+
+def test_the_report_tells_how_well_each_stage_foretells_the_final_value(tmp_path):
+    study = tune.open_study(config(tmp_path, prune_at=[0.25, 0.5]))
+    for early, late, final in [(3, 1, 1), (2, 2, 2), (1, 3, 3), (0, 4, 4)]:
+        trial = study.ask()
+        trial.report(early, 0)
+        trial.report(late, 1)
+        study.tell(trial, final)
+    assert tune.stage_agreement(study.get_trials(), [0.25, 0.5])[-2:] == [
+        "- at 0.25 of the steps: -1.00 over 4 trials", "- at 0.5 of the steps: 1.00 over 4 trials"]
+
+
 # --- studies end to end ------------------------------------------------------------------------
 
 
