@@ -421,7 +421,7 @@ def open_study(config: Config, create: bool = True):
 
 
 def pruner_label(config: Config) -> str:
-    """How the trials an invocation starts are pruned, kept with each trial: the pruner is not one of
+    """How the trials an invocation runs are pruned, kept with each trial: the pruner is not one of
     a study's settings (a complete trial ran the same whatever pruned the others), so it may change."""
     if config.pruner == "median" and config.prune_from > 0:
         return f"median from {config.prune_from:g}"
@@ -429,7 +429,7 @@ def pruner_label(config: Config) -> str:
 
 
 def pruners_by_trial(trials) -> list[tuple[str, str]]:
-    """Each pruner label with the trial numbers it pruned, as spans: [("median", "0-19"), ...]."""
+    """Each pruner label with the numbers of the trials it ran under, as spans: [("median", "0-19"), ...]."""
     numbers: dict[str, list[int]] = {}
     for trial in trials:
         numbers.setdefault(trial.user_attrs.get("pruner", "not recorded"), []).append(trial.number)
@@ -513,6 +513,7 @@ class Tuner:
                                                                   TrialState.FAIL)))
 
     def start(self, trial, values: dict, stage: int = 0) -> TrialRuns:
+        trial.set_user_attr("pruner", pruner_label(self.config))  # the pruner that decides its stages from here
         jobs, pauses = trial_jobs(self.config, self.cases, trial.number, trial_argv(self.dimensions, values), self.extra)
         runs = TrialRuns(trial, values, jobs, pauses, stage=stage)
         self.active.append(runs)
@@ -521,7 +522,6 @@ class Tuner:
 
     def new_trial(self) -> TrialRuns:
         trial = self.study.ask()
-        trial.set_user_attr("pruner", pruner_label(self.config))
         values = sample(trial, self.dimensions)
         print(f"trial {trial.number}: {shlex.join(trial_argv(self.dimensions, values))}", flush=True)
         return self.start(trial, values)
@@ -767,7 +767,8 @@ def spearman(xs, ys) -> float:
         for value in np.unique(values):  # ties: the mean of their ranks
             ranked[values == value] = ranked[values == value].mean()
         return ranked
-    rx, ry = ranks(xs) - ranks(xs).mean(), ranks(ys) - ranks(ys).mean()
+    rx, ry = ranks(xs), ranks(ys)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
     spread = math.sqrt(float((rx ** 2).sum() * (ry ** 2).sum()))
     return float((rx * ry).sum() / spread) if spread else float("nan")
 
