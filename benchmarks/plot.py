@@ -1,6 +1,6 @@
 """Figures and a table of a sweep run by reproduce.py, from its TensorBoard event files.
 
-    python benchmarks/plot.py --sweeps report report-bipedalwalker   # -> benchmarks/results/report/
+    python benchmarks/plot.py --sweeps report bipedalwalker-full   # -> benchmarks/results/report/
 
 One PNG per figure of the report: the mean episodic return over seeds with a +/-1 std band,
 against the episode for DDQN (as the report plots it) and environment steps for PPO. A
