@@ -76,6 +76,14 @@ def late_slope(episodes: int = 200) -> Callable[[Run], float]:
     return slope
 
 
+def mean_return_over_steps(run: Run) -> float:
+    """The area under the return-against-steps curve per step: each episode's return weighted by
+    the steps it took, so a run that learns sooner scores higher at the same final return (the
+    measure of a claim about the speed of learning, once the runs go to their full length)."""
+    lengths = np.diff(run.steps, prepend=0)
+    return float(np.sum(run.returns * lengths) / run.steps[-1])
+
+
 def mean_curve_peak(runs: list[Run], window: int = 100) -> float:
     """The highest point of the seeds' mean 100-episode average, episode by episode (up to the
     shortest seed; from the 100th episode on, as the first ones are averages of a few)."""
@@ -239,11 +247,11 @@ CLAIMS = [
     Claim("ppo", "lunarlander-actor-lr-3e-3", "an actor lr of 3e-3, above the critic's 1e-3, is not beneficial",
           compare(final_return, -1, "final return (last 100 episodes)"), best="lunarlander"),
     Claim("ppo_continuous", "bipedalwalker-epochs-10", "K=10 learns slower and less stably than K=80",
-          compare(final_return, -1, "final return (last 100 episodes)"), best="bipedalwalker"),
+          compare(mean_return_over_steps, -1, "mean return over the run's steps (each episode weighted by its length)"), best="bipedalwalker"),
     Claim("ppo_continuous", "bipedalwalker-update-1500", "updating every 1500 steps never ends up learning",
           lambda runs, _: against_zero([final_return(r) for r in runs], -1, "final return (last 100 episodes)")),
     Claim("ppo_continuous", "bipedalwalker-update-30000", "updating every 30000 steps learns, but much slower",
-          compare(final_return, -1, "final return at the same step budget"), best="bipedalwalker"),
+          compare(mean_return_over_steps, -1, "mean return over the run's steps (each episode weighted by its length)"), best="bipedalwalker"),
     Claim("ppo_continuous", "bipedalwalker-actor-lr-3e-3", "an actor lr of 3e-3, above the critic's 1e-3, is not beneficial",
           compare(final_return, -1, "final return (last 100 episodes)"), best="bipedalwalker"),
 ]

@@ -22,6 +22,9 @@ def test_metrics_on_hand_built_returns():
     assert claims.episodes_mean(1, 3)(r) == 2.0
     assert claims.episodes_std(1, 3)(r) == pytest.approx(np.std([1.0, 2.0, 3.0]))
     assert claims.late_slope(50)(r) == pytest.approx(100.0)  # +1 per episode
+    # episodes of 10, 30 and 60 steps returning 1, 2 and 3: (10 + 60 + 180) / 100
+    r = Run(returns=np.array([1.0, 2.0, 3.0]), steps=np.array([10, 40, 100]), seconds=np.zeros(3))
+    assert claims.mean_return_over_steps(r) == 2.5
     # reaches 500 at its 2nd episode, then 400 and 500: shortfalls 100 and 0
     assert claims.shortfall_after_solving(run([20, 500, 400, 500])) == 50.0
     assert claims.shortfall_after_solving(run([20, 30])) == 500.0  # never balanced a whole episode
