@@ -274,10 +274,12 @@ def test_the_numpy_gradient_is_autograds(ppo, norm_adv):
         np.testing.assert_allclose(mine.grad.numpy(), theirs.grad.numpy(), atol=1e-5)
 
 
-def test_the_numpy_update_is_the_autograd_update(ppo):
-    # lunarlander-fast's update (8 minibatches x 10 epochs, normalised advantages, the norm clip), and a KL stop
+@pytest.mark.parametrize("preset, adam_steps_per_update", [("lunarlander-fast", 80), ("lunarlander", 30)])
+def test_the_numpy_update_is_the_autograd_update(ppo, preset, adam_steps_per_update):
+    # lunarlander-fast's update (8 minibatches x 10 epochs, normalised advantages, the norm clip) and the
+    # report's (K=30 full-batch epochs on raw advantages), each also with a KL stop
     for target_kl in (None, 0.02):
-        args = dataclasses.replace(ppo.PRESETS["lunarlander-fast"].args, target_kl=target_kl)
+        args = dataclasses.replace(ppo.PRESETS[preset].args, target_kl=target_kl)
         torch.manual_seed(0)
         agent = ppo.Agent(8, 4, args.hidden_size)
         reference = copy.deepcopy(agent)
@@ -292,7 +294,8 @@ def test_the_numpy_update_is_the_autograd_update(ppo):
         torch_stats = ppo.update_agent(reference, optimizer, tuple(torch.from_numpy(x) for x in batch), args,
                                        np.random.default_rng(2))
         steps = adam_steps(optimizer)
-        assert adam_steps(adam.optimizer) == steps and (steps == 80 if target_kl is None else 8 <= steps < 80)
+        full = adam_steps_per_update
+        assert adam_steps(adam.optimizer) == steps and (steps == full if target_kl is None else 1 <= steps < full)
         for name, value in torch_stats.items():
             assert stats[name] == pytest.approx(value, rel=1e-4, abs=1e-5), name
         for mine, theirs in zip(agent.parameters(), reference.parameters()):
