@@ -205,6 +205,10 @@ def converges_tightly(runs: list[Run], best: list[Run], first: int, last: int, n
     return verdict, why
 
 
+# a claim about the speed of learning, on BipedalWalker's full 3e6 steps, where the final return
+# tells where a run ends rather than how soon it got there
+learns_sooner = compare(mean_return_over_steps, -1, "mean return over the run's steps (each episode weighted by its length)")
+
 CLAIMS = [
     Claim("ddqn", "cartpole", "the dips shrink over the 500 episodes ((mean - std) trends upwards)",
           lambda runs, _: against_zero([episodes_mean(401, 500)(r) - episodes_mean(201, 300)(r) for r in runs], +1,
@@ -247,11 +251,11 @@ CLAIMS = [
     Claim("ppo", "lunarlander-actor-lr-3e-3", "an actor lr of 3e-3, above the critic's 1e-3, is not beneficial",
           compare(final_return, -1, "final return (last 100 episodes)"), best="lunarlander"),
     Claim("ppo_continuous", "bipedalwalker-epochs-10", "K=10 learns slower and less stably than K=80",
-          compare(mean_return_over_steps, -1, "mean return over the run's steps (each episode weighted by its length)"), best="bipedalwalker"),
+          learns_sooner, best="bipedalwalker"),
     Claim("ppo_continuous", "bipedalwalker-update-1500", "updating every 1500 steps never ends up learning",
           lambda runs, _: against_zero([final_return(r) for r in runs], -1, "final return (last 100 episodes)")),
     Claim("ppo_continuous", "bipedalwalker-update-30000", "updating every 30000 steps learns, but much slower",
-          compare(mean_return_over_steps, -1, "mean return over the run's steps (each episode weighted by its length)"), best="bipedalwalker"),
+          learns_sooner, best="bipedalwalker"),
     Claim("ppo_continuous", "bipedalwalker-actor-lr-3e-3", "an actor lr of 3e-3, above the critic's 1e-3, is not beneficial",
           compare(final_return, -1, "final return (last 100 episodes)"), best="bipedalwalker"),
 ]

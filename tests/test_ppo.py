@@ -274,8 +274,8 @@ def test_the_numpy_gradient_is_autograds(ppo, norm_adv):
         np.testing.assert_allclose(mine.grad.numpy(), theirs.grad.numpy(), atol=1e-5)
 
 
-@pytest.mark.parametrize("preset, adam_steps_per_update", [("lunarlander-fast", 80), ("lunarlander", 30)])
-def test_the_numpy_update_is_the_autograd_update(ppo, preset, adam_steps_per_update):
+@pytest.mark.parametrize("preset, minibatches, adam_steps_per_update", [("lunarlander-fast", 8, 80), ("lunarlander", 1, 30)])
+def test_the_numpy_update_is_the_autograd_update(ppo, preset, minibatches, adam_steps_per_update):
     # lunarlander-fast's update (8 minibatches x 10 epochs, normalised advantages, the norm clip) and the
     # report's (K=30 full-batch epochs on raw advantages), each also with a KL stop
     for target_kl in (None, 0.02):
@@ -294,8 +294,9 @@ def test_the_numpy_update_is_the_autograd_update(ppo, preset, adam_steps_per_upd
         torch_stats = ppo.update_agent(reference, optimizer, tuple(torch.from_numpy(x) for x in batch), args,
                                        np.random.default_rng(2))
         steps = adam_steps(optimizer)
-        full = adam_steps_per_update
-        assert adam_steps(adam.optimizer) == steps and (steps == full if target_kl is None else 1 <= steps < full)
+        # the KL stop is checked after each epoch's minibatches, so it stops on a whole epoch
+        stopped = minibatches <= steps < adam_steps_per_update and steps % minibatches == 0
+        assert adam_steps(adam.optimizer) == steps and (steps == adam_steps_per_update if target_kl is None else stopped)
         for name, value in torch_stats.items():
             assert stats[name] == pytest.approx(value, rel=1e-4, abs=1e-5), name
         for mine, theirs in zip(agent.parameters(), reference.parameters()):
