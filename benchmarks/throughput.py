@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import math
 import os
 import resource
@@ -40,6 +41,7 @@ import torch
 import tyro
 
 from cleanrl_style.plumbing.envs import make_vector_env
+from cleanrl_style.plumbing.gradients import GradientStep
 from cleanrl_style.plumbing.runfolder import read_events
 from common import check_cases, make_folder, script_module
 
@@ -156,9 +158,9 @@ def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, f
     return window_steps / durations.sum(), shares, cores_busy
 
 def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
-    """Milliseconds per gradient step: the script's on the CPU (replay sampling, targets, loss, step, in
-    numpy) and a bare torch forward + backward + Adam step of the same network on a fixed batch of
-    the same size."""
+    """Milliseconds per gradient step: the script's as its run takes it (replay sampling, the step on its
+    td_loss, compiled unless --no-compile) and a bare torch forward + backward + Adam step of the same
+    network on a fixed batch of the same size."""
     script = script_module("ddqn")
     envs = make_vector_env(dataclasses.replace(args, num_envs=1, vector_mode="sync"), script.make_env,
                            tempfile.gettempdir())
@@ -171,13 +173,14 @@ def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
                rng.normal(size=(100, obs_dim)).astype(np.float32), rng.random(100) < 0.05)
     q_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
     target_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
-    learner = script.NumpyQLearner(q_network, target_network, torch.optim.Adam(q_network.parameters(),
-                                                                             lr=args.learning_rate, fused=True))
+    step = GradientStep(functools.partial(script.td_loss, q_network, target_network, args), q_network,
+                        torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True),
+                        compile=args.compile)
     bare_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
     optimizer = torch.optim.Adam(bare_network.parameters(), lr=args.learning_rate, fused=True)
 
     def full_step():
-        learner.step(rb.sample(args.batch_size), args.gamma, args.double_q)
+        step(*(torch.from_numpy(x) for x in rb.sample(args.batch_size)))
 
     x = torch.randn(args.batch_size, obs_dim)
     a = torch.randint(0, n_actions, (args.batch_size, 1))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import os
 import sys
 import time
@@ -38,9 +39,9 @@ from cleanrl_style.plumbing.cli import BEYOND, Preset, RunFlags, Script, command
 from cleanrl_style.plumbing.envs import StandInAutoreset, close_envs, make_vector_env
 from cleanrl_style.plumbing.evaluation import evaluate_saved_model as evaluate_saved_policy
 from cleanrl_style.plumbing.logs import PhaseTimer
-from cleanrl_style.plumbing.numpy_nets import FlatAdam, layer, layer_norm_backward, layer_norm_forward, linear_backward
-from cleanrl_style.plumbing.processes import (SharedCounters, SharedEpisodes, SharedStreams, SharedWeights, Worker,
-                                              shared_zeros)
+from cleanrl_style.plumbing.gradients import GradientStep
+from cleanrl_style.plumbing.numpy_nets import NumpyForward, TorchForward, acting_forward
+from cleanrl_style.plumbing.processes import ReplayShared, Worker, shared_zeros
 from cleanrl_style.plumbing.training import STOPS, Training, report
 
 
@@ -175,27 +176,6 @@ class QNetwork(nn.Module):
         return self.network(x)
 
 
-class NumpyQNetwork:
-    """The Q-network's forward pass in numpy, for acting: it runs on a few observations per vector step,
-    where torch's per-op dispatch costs more than the maths. On the CPU the arrays are views of the
-    torch parameters, so every optimizer step shows in them; elsewhere `sync` copies them."""
-
-    def __init__(self, q_network: QNetwork):
-        self.q_network = q_network
-        self.sync()
-
-    def sync(self) -> None:
-        first, norm, _, last = self.q_network.network
-        params = (first.weight, first.bias, norm.weight, norm.bias, last.weight, last.bias)
-        self.w1, self.b1, self.gain, self.shift, self.w2, self.b2 = (p.detach().cpu().numpy() for p in params)
-        self.eps = norm.eps
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        h = obs @ self.w1.T + self.b1
-        h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + self.eps) * self.gain + self.shift
-        return np.maximum(h, 0.0) @ self.w2.T + self.b2
-
-
 class ReplayBuffer:
     """A ring buffer of transitions in preallocated numpy arrays; the oldest is overwritten first.
     `alloc` is np.zeros, or `shared_zeros` for a memory that the collector process fills."""
@@ -260,53 +240,16 @@ def td_target(rewards: torch.Tensor, terminations: torch.Tensor, next_q_target: 
     return rewards + gamma * (1.0 - terminations) * next_value
 
 
-def gradient_step(q_network: QNetwork, target_network: QNetwork, optimizer: torch.optim.Optimizer,
-                  batch: tuple[torch.Tensor, ...], gamma: float, double_q: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """One Adam step on the MSE between Q(s, a) and the TD targets of a replay batch
-    (obs, actions, rewards, next obs, terminations); return the loss and the mean Q(s, a)."""
-    b_obs, b_actions, b_rewards, b_next_obs, b_terminations = batch
+def td_loss(q_network: QNetwork, target_network: QNetwork, args: Args, obs: torch.Tensor, actions: torch.Tensor,
+            rewards: torch.Tensor, next_obs: torch.Tensor, terminations: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    """The MSE between Q(s, a) and the TD targets of a replay batch; with it, the mean Q(s, a)."""
     with torch.no_grad():
-        next_q_target = target_network(b_next_obs)
-        next_q_online = q_network(b_next_obs) if double_q else None
-        targets = td_target(b_rewards, b_terminations, next_q_target, gamma, next_q_online)
-    q_taken = q_network(b_obs).gather(1, b_actions.unsqueeze(1)).squeeze(1)
+        next_q_target = target_network(next_obs)
+        next_q_online = q_network(next_obs) if args.double_q else None
+        targets = td_target(rewards, terminations, next_q_target, args.gamma, next_q_online)
+    q_taken = q_network(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
     loss = F.mse_loss(q_taken, targets)
-    optimizer.zero_grad()
-    loss.backward()
-    optimizer.step()
-    return loss.detach(), q_taken.detach().mean()
-
-
-class NumpyQLearner:
-    """`gradient_step` without autograd, on the CPU: the same targets and loss, the loss's gradient
-    derived by hand (a test checks it against autograd's), and torch's Adam on flat buffers that the
-    Q-network and the optimizer view (plumbing.numpy_nets)."""
-
-    def __init__(self, q_network: QNetwork, target_network: QNetwork, optimizer: torch.optim.Optimizer):
-        self.adam = FlatAdam(optimizer)  # first: it moves the parameters that the views below see
-        first, norm, _, last = q_network.network
-        self.first, self.norm, self.last, self.eps = layer(first), layer(norm), layer(last), norm.eps
-        self.online, self.target = NumpyQNetwork(q_network), NumpyQNetwork(target_network)
-
-    @np.errstate(all="ignore")  # a diverged run's NaNs pass silently, as in torch; check_finite stops it
-    def step(self, batch: tuple[np.ndarray, ...], gamma: float, double_q: bool) -> tuple[float, float]:
-        """One Adam step on a replay batch; return the loss and the mean Q(s, a)."""
-        obs, actions, rewards, next_obs, terminations = batch
-        rows = np.arange(len(obs))
-        next_q_target = self.target(next_obs)
-        next_value = next_q_target[rows, self.online(next_obs).argmax(1)] if double_q else next_q_target.max(1)
-        targets = rewards + gamma * (1.0 - terminations) * next_value
-        pre_norm = obs @ self.first.weight.T + self.first.bias
-        normed, normalised, inv_std = layer_norm_forward(self.norm, pre_norm, self.eps)
-        hidden = np.maximum(normed, 0.0)
-        q_taken = (hidden @ self.last.weight.T + self.last.bias)[rows, actions]
-        d_q = np.zeros((len(obs), len(self.last.bias)), dtype=np.float32)
-        d_q[rows, actions] = (2.0 / len(obs)) * (q_taken - targets)  # d MSE / d Q(s, a)
-        d_hidden = linear_backward(self.last, hidden, d_q)
-        d_pre_norm = layer_norm_backward(self.norm, normalised, inv_std, d_hidden * (normed > 0))
-        linear_backward(self.first, obs, d_pre_norm, need_input_grad=False)
-        self.adam.step()
-        return float(((q_taken - targets) ** 2).mean()), float(q_taken.mean())
+    return loss, {"td_loss": loss.detach(), "q_values": q_taken.detach().mean()}
 
 
 def steps_crossed(before: int, after: int, every: int) -> int:
@@ -315,7 +258,7 @@ def steps_crossed(before: int, after: int, every: int) -> int:
     return after // every - before // every
 
 
-def epsilon_greedy(acting_q_network: NumpyQNetwork, obs: np.ndarray, epsilon: float,
+def epsilon_greedy(acting_q_network: NumpyForward | TorchForward, obs: np.ndarray, epsilon: float,
                    explore_rng: np.random.Generator, action_space: gym.Space) -> np.ndarray:
     """Each env explores on its own draw: a random action with probability epsilon, else the
     greedy one. The network runs only if some env acts greedily, the space samples only if one explores."""
@@ -341,7 +284,9 @@ class Acting:
                  restored: dict | None = None):
         self.envs = make_vector_env(args, make_env, run_dir)
         self.envs.action_space.seed(args.seed)
-        self.q_network, self.rb = NumpyQNetwork(q_network), rb
+        self.q_network = acting_forward(q_network.network, q_network.network[0].in_features, "the Q network",
+                                        reference=q_network)
+        self.rb = rb
         self.explore_rng = np.random.default_rng(args.seed + 1)
         self.streams = {"explore": self.explore_rng, "action_space": self.envs.action_space.np_random}
         self.autoreset = np.zeros(args.num_envs, dtype=bool)
@@ -363,29 +308,8 @@ class Acting:
         return rewards, real, self.autoreset
 
 
-class Shared:
-    """--pipeline: a collector process (`run_collector`) steps the envs into the replay memory, shared with the
-    learner (`learn_beside_collector`); each waits when it runs ahead, the learner when it took the gradient
-    steps due, the collector when more than a vector step's worth are due. They also share the counters that
-    make stored transitions visible, the weights, the episodes, the collector's seconds, and its checkpoint state."""
-
-    def __init__(self, args: Args, q_network: QNetwork, rb: ReplayBuffer, restored: dict | None):
-        restored = restored or {"global_step": 0, "gradient_steps": 0, "episodes": {"returns": []}}
-        self.counters = SharedCounters(global_step=restored["global_step"], learning_from=restored.get("learning_from", -1),
-                                       buffer_pos=rb.pos, buffer_size=rb.size, gradient_steps=restored["gradient_steps"])
-        self.weights = SharedWeights(q_network, restored["gradient_steps"])
-        self.episodes = SharedEpisodes(args.num_envs, finished=len(restored["episodes"]["returns"]))
-        self.phase_seconds = shared_zeros(2, np.float64)  # the collector's, in the env and in acting
-        self.streams, self.autoreset = SharedStreams("explore", "action_space"), shared_zeros(args.num_envs, bool)
-
-    def write_acting(self, acting: Acting) -> None:
-        """In the collector: what only it knows, for the learner's checkpoint."""
-        self.streams.write(acting.streams)
-        self.autoreset[:] = acting.autoreset
-
-
 def run_collector(connection, control, args: Args, run_dir: str, q_network: QNetwork, rb: ReplayBuffer,
-                  shared: Shared, restored: dict | None) -> None:
+                  shared: ReplayShared, restored: dict | None) -> None:
     """The collector process: act, step, store, count episodes, take new weights; wait while the learner
     is behind on the gradient steps due, or takes a checkpoint; stop at the budget or when told."""
     counters, episodes, timer = shared.counters, shared.episodes, PhaseTimer("env", "act")
@@ -400,7 +324,7 @@ def run_collector(connection, control, args: Args, run_dir: str, q_network: QNet
             if interrupted := bool(control.stop[0]):
                 break
             if control.pause[0]:  # a checkpoint: what only this process knows, then wait
-                shared.write_acting(acting)
+                shared.write_acting(acting.streams, acting.autoreset)
                 control.hold()
                 continue
             shared.weights.take(q_network)
@@ -416,12 +340,12 @@ def run_collector(connection, control, args: Args, run_dir: str, q_network: QNet
             counters["global_step"] = global_step
     finally:
         if acting is not None:
-            shared.write_acting(acting)  # for the checkpoint at the end
+            shared.write_acting(acting.streams, acting.autoreset)  # for the checkpoint at the end
             close_envs(acting.envs, args.vector_mode, interrupted)
 
 
-def learn_beside_collector(collector: Worker, shared: Shared, args: Args, run: Training, q_network: QNetwork,
-                           target_network: QNetwork, optimizer: torch.optim.Optimizer, learner: NumpyQLearner | None,
+def learn_beside_collector(collector: Worker, shared: ReplayShared, args: Args, run: Training, q_network: QNetwork,
+                           target_network: QNetwork, optimizer: torch.optim.Optimizer, step: GradientStep,
                            rb: ReplayBuffer) -> None:
     """The learner's loop with --pipeline: log the collector's episodes, take the gradient steps due, sync the
     target as their env steps cross multiples of C, publish the weights, and pause the collector for checkpoints."""
@@ -440,10 +364,10 @@ def learn_beside_collector(collector: Worker, shared: Shared, args: Args, run: T
             with run.timer("update"):
                 rb.pos, rb.size = counters["buffer_pos"], counters["buffer_size"]
                 # the environment step at which the serial loop takes this gradient step
-                step = args.train_frequency * (learning_from // args.train_frequency + gradient_steps + 1)
-                gradient_steps = replay_step(run, args, q_network, target_network, optimizer, learner, rb,
-                                             gradient_steps, step, skip_next=2 * args.num_envs)
-                if steps_crossed(step - args.train_frequency, step, args.target_network_frequency):
+                at_step = args.train_frequency * (learning_from // args.train_frequency + gradient_steps + 1)
+                gradient_steps = replay_step(run, args, q_network, step, rb, gradient_steps, at_step,
+                                             skip_next=2 * args.num_envs)
+                if steps_crossed(at_step - args.train_frequency, at_step, args.target_network_frequency):
                     target_network.load_state_dict(q_network.state_dict())
                 shared.weights.publish(q_network, gradient_steps)
                 counters["gradient_steps"] = gradient_steps
@@ -465,7 +389,7 @@ def learn_beside_collector(collector: Worker, shared: Shared, args: Args, run: T
         checkpoint_beside_collector(shared, args, run, q_network, target_network, optimizer, rb)
 
 
-def log_collected_episodes(shared: Shared, args: Args, run: Training, global_step: int) -> None:
+def log_collected_episodes(shared: ReplayShared, args: Args, run: Training, global_step: int) -> None:
     """Log the episodes that the collector finished since the last call, in order, with the epsilon after each."""
     for step in shared.episodes.drain(run.episodes):
         run.writer.add_scalar("charts/epsilon", epsilon_at(len(run.episodes.returns), args.start_e, args.end_e,
@@ -473,7 +397,7 @@ def log_collected_episodes(shared: Shared, args: Args, run: Training, global_ste
         run.show_progress(global_step)
 
 
-def checkpoint_beside_collector(shared: Shared, args: Args, run: Training, q_network: QNetwork,
+def checkpoint_beside_collector(shared: ReplayShared, args: Args, run: Training, q_network: QNetwork,
                                 target_network: QNetwork, optimizer: torch.optim.Optimizer, rb: ReplayBuffer) -> None:
     """--pipeline's checkpoint, the collector paused or ended: the serial loop's, from the shared state."""
     counters = shared.counters
@@ -495,23 +419,17 @@ def checkpoint(run: Training, global_step: int, gradient_steps: int, autoreset: 
                    **extra)
 
 
-def replay_step(run: Training, args: Args, q_network: QNetwork, target_network: QNetwork,
-                optimizer: torch.optim.Optimizer, learner: NumpyQLearner | None, rb: ReplayBuffer, gradient_steps: int,
-                step: int, skip_next=0) -> int:
-    """The `gradient_steps`+1-th gradient step, on a replay batch, at env step `step` (in numpy with a
-    `learner`, on the CPU); every 100th logs the TD loss and the mean Q(s, a), and stops the run where
-    either diverged. Return the gradient steps taken."""
-    batch = rb.sample(args.batch_size, skip_next)
-    if learner is not None:
-        loss, q_taken = learner.step(batch, args.gamma, args.double_q)
-    else:
-        loss, q_taken = gradient_step(q_network, target_network, optimizer,
-                                      tuple(torch.from_numpy(x).to(run.device) for x in batch), args.gamma, args.double_q)
+def replay_step(run: Training, args: Args, q_network: QNetwork, step: GradientStep, rb: ReplayBuffer,
+                gradient_steps: int, global_step: int, skip_next=0) -> int:
+    """The `gradient_steps`+1-th gradient step (`step`: plumbing.gradients, eager or compiled), on a replay
+    batch, at env step `global_step`; every 100th logs the TD loss and the mean Q(s, a), and stops the run
+    where either diverged. Return the gradient steps taken."""
+    stats = step(*(torch.from_numpy(x).to(run.device) for x in rb.sample(args.batch_size, skip_next)))
     if (gradient_steps := gradient_steps + 1) % 100 == 0:
-        td_loss = float(loss)
-        run.check_finite({"td_loss": td_loss}, q_network, step)
-        run.writer.add_scalar("losses/td_loss", td_loss, step)
-        run.writer.add_scalar("losses/q_values", float(q_taken), step)
+        td_loss, q_values = stats["td_loss"].item(), stats["q_values"].item()
+        run.check_finite({"td_loss": td_loss}, q_network, global_step)
+        run.writer.add_scalar("losses/td_loss", td_loss, global_step)
+        run.writer.add_scalar("losses/q_values", q_values, global_step)
     return gradient_steps
 
 
@@ -533,10 +451,11 @@ def main(args: Args, preset: str = "") -> dict:
     if restored:
         run.restore({}, q_network=q_network, target_network=target_network, optimizer=optimizer)
         rb.restore(restored["replay_buffer"])
-    # on the CPU the gradient steps run in numpy on flat buffers that the network and the optimizer view
-    learner = NumpyQLearner(q_network, target_network, optimizer) if device.type == "cpu" else None
+    # one optimizer step on td_loss, eager or compiled from it (--compile), the same on every device
+    step = GradientStep(functools.partial(td_loss, q_network, target_network, args), q_network, optimizer,
+                        compile=args.compile, name="the gradient step")
     if args.pipeline:
-        shared = Shared(args, q_network, rb, restored)
+        shared = ReplayShared(args.num_envs, q_network, rb, restored, streams=("explore", "action_space"))
         acting_network = copy.deepcopy(q_network).cpu()  # the collector never touches the learner's device
         collector = Worker("collector", run_collector, args, run.dir, acting_network, rb, shared, restored)
     else:
@@ -544,7 +463,7 @@ def main(args: Args, preset: str = "") -> dict:
     epsilon = epsilon_at(len(episodes.returns), args.start_e, args.end_e, args.epsilon_decay)
     try:
         if args.pipeline:
-            learn_beside_collector(collector, shared, args, run, q_network, target_network, optimizer, learner, rb)
+            learn_beside_collector(collector, shared, args, run, q_network, target_network, optimizer, step, rb)
         else:
             while len(episodes.returns) < args.total_episodes and global_step < args.total_timesteps:
                 # --- act, step, store: an autoreset step is no transition, so only the real ones count
@@ -559,8 +478,7 @@ def main(args: Args, preset: str = "") -> dict:
                 with timer("update"):
                     if global_step >= args.learning_starts and rb.size >= args.batch_size:
                         for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
-                            gradient_steps = replay_step(run, args, q_network, target_network, optimizer, learner, rb,
-                                                         gradient_steps, global_step)
+                            gradient_steps = replay_step(run, args, q_network, step, rb, gradient_steps, global_step)
                             if device.type != "cpu":
                                 acting.q_network.sync()
                     if steps_crossed(step_before, global_step, args.target_network_frequency):

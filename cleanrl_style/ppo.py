@@ -18,8 +18,8 @@ algorithm (checkpoints, logging, the command line, processes) comes from cleanrl
 
 from __future__ import annotations
 
-import copy
 import dataclasses
+import functools
 import os
 import sys
 import time
@@ -32,17 +32,17 @@ import torch
 import torch.nn as nn
 from gymnasium.wrappers.utils import RunningMeanStd
 
-from cleanrl_style.plumbing.checkpoints import (load_weights, random_streams, read_model, running_statistics,
-                                                saved_statistics, statistics_values)
+from cleanrl_style.plumbing.checkpoints import (load_weights, read_model, running_statistics, saved_statistics,
+                                                statistics_values)
 from cleanrl_style.plumbing.checks import (check_memory, check_script_args, require_at_least_one, require_dividing,
                                            require_not_negative, require_positive, require_unit_interval)
 from cleanrl_style.plumbing.cli import BEYOND, Preset, RunFlags, Script, command_line, named
 from cleanrl_style.plumbing.envs import StandInAutoreset, close_envs, make_vector_env
 from cleanrl_style.plumbing.evaluation import evaluate_saved_model as evaluate_saved_policy
 from cleanrl_style.plumbing.logs import PhaseTimer, explained_variance
-from cleanrl_style.plumbing.numpy_nets import (FlatAdam, Layer, clip_grad_norm, linear_layers,
-                                               tanh_mlp_backward, tanh_mlp_forward)
-from cleanrl_style.plumbing.processes import SharedWeights, Worker, read_weights, shared_zeros
+from cleanrl_style.plumbing.gradients import GradientStep
+from cleanrl_style.plumbing.numpy_nets import acting_forward
+from cleanrl_style.plumbing.rollouts import Pipeline, Serial, checkpoint
 from cleanrl_style.plumbing.training import STOPS, Training, report
 
 
@@ -189,37 +189,24 @@ class Agent(nn.Module):
         return log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1), entropy, self.value(obs)
 
 
-def numpy_layers(network: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(weight, bias) of each Linear layer as numpy arrays; on the CPU they share the torch
-    parameters' memory, so every in-place optimizer step shows in them."""
-    return [(m.weight.detach().cpu().numpy(), m.bias.detach().cpu().numpy()) for m in network if isinstance(m, nn.Linear)]
-
-
-def numpy_mlp(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
-    """The forward pass of `mlp` (tanh between layers) in numpy."""
-    for i, (weight, bias) in enumerate(layers):
-        x = x @ weight.T + bias
-        if i < len(layers) - 1:
-            x = np.tanh(x)
-    return x
-
-
 class NumpyPolicy:
-    """The agent's acting in numpy, beside `Agent.policy_and_value` (a test keeps the two equal): it
-    runs on a few observations per vector step, where torch's per-op dispatch costs more than the
-    maths. Call `sync` after each update (free on the CPU, where the arrays are views of the weights)."""
+    """The agent's acting in numpy: the actor's and the critic's forward passes derived from their torch
+    layers and checked against them (plumbing.numpy_nets), the softmax and its sampling here; a test keeps
+    it equal to `Agent.policy_and_value`. Call `sync` after each update (free on the CPU, where the arrays
+    are views of the weights)."""
 
     def __init__(self, agent: Agent, seed: int | np.random.SeedSequence):
-        self.agent = agent
+        obs_dim = agent.actor[0].in_features
+        self.actor, self.critic = acting_forward(agent.actor, obs_dim, "the actor"), acting_forward(agent.critic, obs_dim, "the critic")
         self.rng = np.random.default_rng(seed)
-        self.sync()
 
     def sync(self) -> None:
-        self.actor, self.critic = numpy_layers(self.agent.actor), numpy_layers(self.agent.critic)
+        self.actor.sync()
+        self.critic.sync()
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sample actions; return them with their log-probabilities and the states' values."""
-        logits = numpy_mlp(self.actor, obs)
+        logits = self.actor(obs)
         logits = logits - logits.max(-1, keepdims=True)
         log_probs = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
         # inverse-CDF sampling: the first action whose cumulative probability exceeds u
@@ -228,7 +215,7 @@ class NumpyPolicy:
         return actions, log_probs[np.arange(len(obs)), actions], self.value(obs)
 
     def value(self, obs: np.ndarray) -> np.ndarray:
-        return numpy_mlp(self.critic, obs)[:, 0]
+        return self.critic(obs)[:, 0]
 
 
 @dataclass
@@ -352,96 +339,44 @@ def clipped_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef
     return -torch.min(unclipped, clipped).mean()
 
 
-def update_agent(agent: Agent, optimizer: torch.optim.Optimizer, batch: tuple[torch.Tensor, ...], args: Args,
-                 minibatch_rng: np.random.Generator) -> dict[str, float]:
-    """K epochs over the batch (obs, actions, old log-probs, advantages, returns), each in
-    `num_minibatches` gradient steps of the clipped loss; return the last step's statistics."""
-    b_obs, b_actions, b_logprobs, b_advantages, b_returns = batch
-    batch_size = len(b_obs)
+def ppo_loss(agent: Agent, args: Args, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
+             advantages: torch.Tensor, returns: torch.Tensor, *policy_inputs) -> tuple[torch.Tensor, dict]:
+    """The loss of one minibatch: the clipped surrogate, plus vf_coef times the critic's MSE to the returns,
+    minus ent_coef times the entropy; with it, what the update logs (`policy_inputs` go to the policy)."""
+    new_logprobs, entropy, new_values = agent.policy_and_value(obs, actions, *policy_inputs)
+    log_ratio = new_logprobs - old_logprobs
+    ratio = log_ratio.exp()
+    if args.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    policy_loss = clipped_policy_loss(ratio, advantages, args.clip_coef)
+    value_loss = ((new_values - returns) ** 2).mean()
+    entropy_loss = entropy.mean()
+    loss = policy_loss + args.vf_coef * value_loss - args.ent_coef * entropy_loss
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - log_ratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > args.clip_coef).float().mean()
+    return loss, {"policy_loss": policy_loss.detach(), "value_loss": value_loss.detach(),
+                  "entropy": entropy_loss.detach(), "approx_kl": approx_kl, "clipfrac": clipfrac}
+
+
+def update_agent(step: GradientStep, batch: tuple[torch.Tensor, ...], args: Args, minibatch_rng: np.random.Generator,
+                 *policy_inputs) -> dict[str, float]:
+    """K epochs over the batch (obs, actions, old log-probs, advantages, returns), each in `num_minibatches`
+    optimizer steps on `ppo_loss` (`step`: plumbing.gradients, eager or compiled), the minibatches drawn
+    from `minibatch_rng`; return the last step's statistics, with the clip fraction of all of them."""
     clipfracs = []
     for epoch in range(args.update_epochs):
-        # the report's one full-batch step indexes nothing; minibatches index with a torch tensor,
-        # which torch need not convert as it does a numpy index array
-        minibatches = [slice(None)] if args.num_minibatches == 1 else torch.from_numpy(
-            minibatch_rng.permutation(batch_size)).to(b_obs.device).tensor_split(args.num_minibatches)
-        for mb in minibatches:
-            new_logprobs, entropy, new_values = agent.policy_and_value(b_obs[mb], b_actions[mb])
-            log_ratio = new_logprobs - b_logprobs[mb]
-            ratio = log_ratio.exp()
-            with torch.no_grad():
-                approx_kl = ((ratio - 1) - log_ratio).mean()
-                clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean())
-            mb_advantages = b_advantages[mb]
-            if args.norm_adv:
-                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
-            policy_loss = clipped_policy_loss(ratio, mb_advantages, args.clip_coef)
-            value_loss = ((new_values - b_returns[mb]) ** 2).mean()
-            entropy_loss = entropy.mean()
-            loss = policy_loss + args.vf_coef * value_loss - args.ent_coef * entropy_loss
-            optimizer.zero_grad()
-            loss.backward()
-            if args.max_grad_norm is not None:
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-            optimizer.step()
-        if args.target_kl is not None and approx_kl.item() > args.target_kl:
+        shuffled = batch
+        if args.num_minibatches > 1:  # one gather per epoch; the minibatches are slices of it
+            order = torch.from_numpy(minibatch_rng.permutation(len(batch[0]))).to(batch[0].device)
+            shuffled = tuple(x[order] for x in batch)
+        for minibatch in zip(*(x.tensor_split(args.num_minibatches) for x in shuffled)):
+            stats = step(*minibatch, *policy_inputs)
+            clipfracs.append(stats["clipfrac"])
+        if args.target_kl is not None and stats["approx_kl"].item() > args.target_kl:
             break
     # one host sync per update, not one per minibatch
-    return {"policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy_loss.item(),
-            "approx_kl": approx_kl.item(), "clipfrac": torch.stack(clipfracs).mean().item()}
-
-
-def numpy_policy_step(actor: list[Layer], critic: list[Layer], mb: tuple[np.ndarray, ...], args: Args) -> dict:
-    """The clipped loss of `update_agent` on one minibatch (obs, actions, old log-probs, advantages,
-    returns), its gradient derived by hand and written into the networks' gradient buffers; return
-    the loss's terms."""
-    obs, actions, old_logprobs, advantages, returns = mb
-    n, rows = len(obs), np.arange(len(obs))
-    actor_outputs, critic_outputs = tanh_mlp_forward(actor, obs), tanh_mlp_forward(critic, obs)
-    logits = actor_outputs[-1]
-    shifted = logits - logits.max(-1, keepdims=True)
-    log_probs = shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
-    probs = np.exp(log_probs)
-    entropy = -(probs * log_probs).sum(-1)
-    log_ratio = log_probs[rows, actions] - old_logprobs
-    ratio = np.exp(log_ratio)
-    if args.norm_adv:
-        advantages = (advantages - advantages.mean()) / (advantages.std(ddof=1) + 1e-8)
-    unclipped, clipped = ratio * advantages, np.clip(ratio, 1.0 - args.clip_coef, 1.0 + args.clip_coef) * advantages
-    values = critic_outputs[-1][:, 0]
-    # d loss / d logits: the surrogate through the chosen branch of the min (the clipped branch
-    # carries none), d log pi(a) / d logits = onehot(a) - pi, and the entropy's -pi (log pi + H)
-    d_log_prob = np.where(unclipped <= clipped, -advantages / n, 0.0).astype(np.float32) * ratio
-    d_logits = probs * ((args.ent_coef / n) * (log_probs + entropy[:, None]) - d_log_prob[:, None])
-    d_logits[rows, actions] += d_log_prob
-    tanh_mlp_backward(actor, actor_outputs, d_logits)
-    tanh_mlp_backward(critic, critic_outputs, ((2.0 * args.vf_coef / n) * (values - returns))[:, None])
-    return {"policy_loss": -np.minimum(unclipped, clipped).mean(), "value_loss": ((values - returns) ** 2).mean(),
-            "entropy": entropy.mean(), "approx_kl": ((ratio - 1) - log_ratio).mean(),
-            "clipfrac": (np.abs(ratio - 1.0) > args.clip_coef).mean()}
-
-
-@np.errstate(all="ignore")  # a diverged run's NaNs pass silently, as in torch; check_finite stops it
-def numpy_update_agent(minibatch_step, adam: FlatAdam, batch: tuple[np.ndarray, ...], args: Args,
-                       minibatch_rng: np.random.Generator) -> dict[str, float]:
-    """`update_agent` without autograd, on the CPU: the same minibatches in the same order, the same loss.
-    `minibatch_step(minibatch)` writes the loss's gradient, derived by hand (the tests check it
-    against autograd's), into `adam`'s buffer and returns the loss's terms."""
-    clipfracs = []
-    for epoch in range(args.update_epochs):
-        shuffled, bounds = batch, [0, len(batch[0])]
-        if args.num_minibatches > 1:  # one gather per epoch; the minibatches are views of it
-            order = minibatch_rng.permutation(len(batch[0]))
-            shuffled = tuple(x[order] for x in batch)
-            bounds = [0, *np.cumsum([len(part) for part in np.array_split(order, args.num_minibatches)])]
-        for start, end in zip(bounds, bounds[1:]):
-            stats = minibatch_step(tuple(x[start:end] for x in shuffled))
-            if args.max_grad_norm is not None:
-                clip_grad_norm(adam.flat.grads, args.max_grad_norm)
-            adam.step()
-            clipfracs.append(stats["clipfrac"])
-        if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
-            break
-    return {**{name: float(value) for name, value in stats.items()}, "clipfrac": float(np.mean(clipfracs))}
+    return {**{name: value.item() for name, value in stats.items()}, "clipfrac": torch.stack(clipfracs).mean().item()}
 
 
 class Collector:
@@ -510,97 +445,6 @@ class Collector:
         close_envs(self.envs, self.vector_mode, interrupted)
 
 
-class Serial(Collector):
-    """The report's order, in one process: collect a rollout with the latest weights, then update."""
-
-    def __init__(self, args: Args, run_dir: str, agent: Agent, acting_seed: np.random.SeedSequence, obs_dim: int,
-                 restored: dict | None = None):
-        super().__init__(args, run_dir, NumpyPolicy(agent, acting_seed), obs_dim, restored)
-        self.rollout, self.version = Rollout.zeros(args.update_timesteps // args.num_envs, args.num_envs, obs_dim), 0
-
-    def next_rollout(self) -> tuple[Rollout, dict]:
-        return self.rollout, self.collect(self.rollout, self.version)
-
-    def publish(self, agent: Agent, version: int) -> None:
-        self.policy.sync()  # free on the CPU, where the numpy policy views the weights
-        self.version = version
-
-    def acting_weights(self) -> None:
-        return None  # the next rollout acts with the learner's own weights
-
-
-class Pipeline:
-    """--pipeline: a collector process fills one of two rollouts while the learner updates on the
-    other. It starts rollout k+1 as soon as it hands over rollout k, acting with the weights of
-    the update before: a lag of one update, which PPO's ratio against the stored log-probabilities
-    of the acting policy corrects, as asynchronous PPO does (Sample Factory's APPO). The rollouts
-    and the published weights lie in shared memory; the collector's report crosses the pipe."""
-
-    def __init__(self, args: Args, run_dir: str, agent: Agent, acting_seed: np.random.SeedSequence, obs_dim: int,
-                 restored: dict | None = None):
-        num_steps = args.update_timesteps // args.num_envs
-        self.rollouts = [Rollout.zeros(num_steps, args.num_envs, obs_dim, alloc=shared_zeros) for _ in range(2)]
-        self.weights = SharedWeights(agent)
-        acting_agent = copy.deepcopy(agent).cpu()  # the collector never touches the learner's device
-        if restored is not None:  # the checkpoint's next rollout acts with the weights of the update before
-            self.weights.flat[:] = restored["acting_weights"].numpy()
-            read_weights(self.weights.flat, acting_agent)
-        self.worker = Worker("collector", run_collector, args, run_dir, acting_agent, acting_seed, obs_dim,
-                             self.rollouts, self.weights, restored)
-
-    def next_rollout(self) -> tuple[Rollout, dict]:
-        _, index, report = self.worker.receive()
-        return self.rollouts[index], report
-
-    def publish(self, agent: Agent, version: int) -> None:
-        """The weights after update `version`, for the next rollout: once the last is read, as it is refilled next."""
-        self.weights.publish(agent, version)
-        self.worker.send(("weights", version))
-
-    def acting_weights(self) -> torch.Tensor:
-        """For a checkpoint: the weights the rollout in flight acts with (those of the update before)."""
-        return torch.from_numpy(self.weights.flat.copy())
-
-    def close(self, interrupted: bool) -> None:
-        self.worker.close(("stop", interrupted))  # a rollout in flight ends at its next step
-
-
-def run_collector(connection, control, args: Args, run_dir: str, agent: Agent, acting_seed: np.random.SeedSequence,
-                  obs_dim: int, rollouts: list[Rollout], weights: SharedWeights, restored: dict | None = None) -> None:
-    """The collector process: fill rollout k, wait for update k's weights (none before the first, unless resumed),
-    take them, hand rollout k over, and go on with rollout k+1 in the other memory."""
-    collector, interrupted = None, False
-    try:
-        collector = Collector(args, run_dir, NumpyPolicy(agent, acting_seed), obs_dim, restored)
-        version, handed = (0, 0) if restored is None else (restored["updates"] - 1, 1)
-        while not control.stop[0]:
-            report = collector.collect(rollouts[handed % 2], version, control.stop)
-            if handed > 0:  # the learner's update on the rollout before brings the weights that act next
-                message = connection.recv()
-                if message[0] == "stop":
-                    interrupted = message[1]
-                    break
-                version = message[1]
-                weights.take(agent)
-            connection.send(("rollout", handed % 2, report))
-            handed += 1
-    finally:
-        if collector is not None:  # politely at the end (a video's last episode is written), abruptly on Ctrl-C
-            collector.close(interrupted)
-
-
-def checkpoint(run: Training, global_step: int, updates: int, agent: Agent, optimizer: torch.optim.Optimizer,
-               rollout: Rollout, report: dict, acting_weights: torch.Tensor | None, minibatch_rng) -> None:
-    """All that the loop needs to go on after this update: the agent, the optimizer, the weights that act
-    next (--pipeline's, one update behind), the collector's state, which envs autoreset next, the streams."""
-    collector = {name: torch.from_numpy(value) if isinstance(value, np.ndarray) else value
-                 for name, value in report["state"].items()}
-    collector["autoreset"] = (rollout.terminations[-1] | rollout.truncations[-1]).tolist()
-    run.checkpoint(global_step, updates=updates, agent=agent.state_dict(), optimizer=optimizer.state_dict(),
-                   acting_weights=acting_weights, collector=collector,
-                   random_streams=random_streams({"minibatch": minibatch_rng}))
-
-
 def main(args: Args, preset: str = "") -> dict:
     """Train; return the run's summary (plumbing.runfolder.run_summary), the agent under "objects"."""
     obs_dim, n_actions = check(args)
@@ -624,9 +468,14 @@ def main(args: Args, preset: str = "") -> dict:
         global_step, updates = restored["global_step"], restored["updates"]
         if obs_rms is not None:
             obs_rms = running_statistics(restored["collector"], prefix="obs_")
-    # on the CPU the update runs in numpy on flat buffers that the agent and the optimizer view
-    adam = FlatAdam(optimizer) if device.type == "cpu" else None
-    source = (Pipeline if args.pipeline else Serial)(args, run.dir, agent, acting_seed, obs_dim, restored)
+    # one optimizer step on ppo_loss, eager or compiled from it (--compile), the same on every device
+    step = GradientStep(functools.partial(ppo_loss, agent, args), agent, optimizer, args.max_grad_norm,
+                        compile=args.compile, dynamic_batch=True)
+    # the rollouts: filled here (Serial), or with --pipeline in a collector process (plumbing.rollouts)
+    make_collector = lambda acting_agent: Collector(args, run.dir, NumpyPolicy(acting_agent, acting_seed),  # noqa: E731
+                                                    obs_dim, restored)
+    make_rollout = functools.partial(Rollout.zeros, args.update_timesteps // args.num_envs, args.num_envs, obs_dim)
+    source = (Pipeline if args.pipeline else Serial)(make_collector, make_rollout, agent, restored)
     if restored:
         source.publish(agent, updates)  # the weights of the checkpoint's last update act next
     try:
@@ -650,13 +499,7 @@ def main(args: Args, preset: str = "") -> dict:
                 returns, advantages = returns_and_advantages(rollout, rollout.last_values, args)
                 batch = tuple(x[rollout.real] for x in (rollout.obs, rollout.actions, rollout.logprobs,
                                                          advantages.astype(np.float32), returns.astype(np.float32)))
-                if adam is not None:
-                    actor, critic = linear_layers(agent.actor), linear_layers(agent.critic)
-                    stats = numpy_update_agent(lambda mb: numpy_policy_step(actor, critic, mb, args), adam, batch,
-                                               args, minibatch_rng)
-                else:
-                    stats = update_agent(agent, optimizer, tuple(torch.from_numpy(x).to(device) for x in batch), args,
-                                         minibatch_rng)
+                stats = update_agent(step, tuple(torch.from_numpy(x).to(device) for x in batch), args, minibatch_rng)
 
             # --- logging, once per update
             writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)

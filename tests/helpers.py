@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import glob
 import json
 import os
@@ -25,6 +26,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing import runfolder
 from cleanrl_style.plumbing.checkpoints import CheckpointError, read_checkpoint, read_file
+from cleanrl_style.plumbing.rollouts import Pipeline, Serial
 from cleanrl_style.plumbing.runfolder import read_completed
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -217,6 +219,7 @@ COMMON_BAD_INPUTS = [
 
 def assert_cli_error(script, argv: list[str], message: str, capsys) -> None:
     """`script.cli(argv)` exits with status 2 and exactly one line on stderr that holds `message`."""
+    capsys.readouterr()  # what came before (a training run's lines) is not the refusal's
     with pytest.raises(SystemExit) as exit_info:
         script.cli(argv)
     assert exit_info.value.code == 2
@@ -586,8 +589,11 @@ def assert_pipeline_hands_over_serial_rollouts(script, args, agent, obs_dim: int
     and equal returns and advantages; only the weights' version differs: one update behind after
     the first rollout."""
     seed = np.random.SeedSequence(args.seed)
-    serial = script.Serial(args, args.runs_dir, agent, seed, obs_dim, *action_dims)
-    pipeline = script.Pipeline(args, args.runs_dir, agent, seed, obs_dim, *action_dims)
+    make_collector = lambda acting_agent: script.Collector(args, args.runs_dir,  # noqa: E731
+                                                           script.NumpyPolicy(acting_agent, seed), obs_dim)
+    make_rollout = functools.partial(script.Rollout.zeros, args.update_timesteps // args.num_envs, args.num_envs,
+                                     obs_dim, *action_dims)
+    serial, pipeline = (source(make_collector, make_rollout, agent) for source in (Serial, Pipeline))
     try:
         for version in range(3):
             (expected, expected_report), (handed, handed_report) = serial.next_rollout(), pipeline.next_rollout()

@@ -1,6 +1,6 @@
 """Each script holds its algorithm in full, so the algorithm code that two scripts share stands in
-each of them on purpose: the env factory in all three, and the returns, advantages, loss, numpy
-networks and pipeline order of the two PPO scripts. These copies must stay word for word the
+each of them on purpose: the env factory in all three, and the returns, advantages, loss, update
+and pipeline order of the two PPO scripts. These copies must stay word for word the
 same: a fix made to one copy fails here until it is made to the others. Everything else that the
 scripts share is plumbing, written once in cleanrl_style/plumbing/. (The maths that the PPO
 scripts share is also checked for equal outputs in test_ppo_continuous.py.)"""
@@ -10,9 +10,8 @@ import inspect
 import pytest
 
 IN_ALL_THREE = ["make_env"]
-IN_BOTH_PPO = ["mlp", "numpy_layers", "numpy_mlp", "normalize_obs", "cut_value_weights", "discounted_returns",
-               "gae_advantages", "normalize", "returns_and_advantages", "clipped_policy_loss", "numpy_update_agent",
-               "run_collector", "checkpoint"]
+IN_BOTH_PPO = ["mlp", "normalize_obs", "cut_value_weights", "discounted_returns", "gae_advantages", "normalize",
+               "returns_and_advantages", "clipped_policy_loss", "ppo_loss", "update_agent"]
 
 
 @pytest.mark.parametrize("name", IN_ALL_THREE)

@@ -3,7 +3,7 @@ environment, the CLI, the TensorBoard file, interruption and one learning run.""
 
 import copy
 import dataclasses
-import inspect
+import functools
 import json
 import os
 import re
@@ -17,6 +17,8 @@ from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing.checkpoints import read_checkpoint
 from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
+from cleanrl_style.plumbing.gradients import GradientStep
+from cleanrl_style.plumbing.numpy_nets import NumpyForward, acting_forward
 from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID,
                      assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_full_disk_stops_the_run_keeping_the_checkpoint_before,
                      assert_a_killed_learner_takes_its_workers, assert_a_terminated_run_resumes_where_it_stopped,
@@ -98,10 +100,11 @@ def test_targets_on_a_hand_built_batch(ddqn):
     torch.testing.assert_close(vanilla, torch.tensor([1.0 + 0.5 * 20.0, 2.0, 3.0 + 0.5 * 4.0]))
 
 
-def test_numpy_q_network_matches_torch_and_follows_the_optimizer(ddqn):
+def test_acting_follows_the_q_network_and_the_optimizer(ddqn):
     torch.manual_seed(0)
     q_network = ddqn.QNetwork(4, 3, 16)
-    acting = ddqn.NumpyQNetwork(q_network)
+    acting = acting_forward(q_network.network, 4, "the Q network", reference=q_network)
+    assert isinstance(acting, NumpyForward)
     obs = np.random.default_rng(0).normal(size=(32, 4)).astype(np.float32)
     np.testing.assert_allclose(acting(obs), q_network(torch.from_numpy(obs)).detach().numpy(), rtol=1e-5, atol=1e-6)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=0.1)
@@ -110,19 +113,25 @@ def test_numpy_q_network_matches_torch_and_follows_the_optimizer(ddqn):
     np.testing.assert_allclose(acting(obs), q_network(torch.from_numpy(obs)).detach().numpy(), rtol=1e-5, atol=1e-6)
 
 
+def td_step(ddqn, q_network, target_network, optimizer, args, compile=False) -> GradientStep:
+    """The script's gradient step on its own loss, as main builds it."""
+    return GradientStep(functools.partial(ddqn.td_loss, q_network, target_network, args), q_network, optimizer,
+                        compile=compile)
+
+
 def test_gradient_step_descends_the_td_loss(ddqn):
     torch.manual_seed(0)
     q_network, target_network = ddqn.QNetwork(4, 2, 16), ddqn.QNetwork(4, 2, 16)
-    optimizer = torch.optim.SGD(q_network.parameters(), lr=0.01)
+    step = td_step(ddqn, q_network, target_network, torch.optim.SGD(q_network.parameters(), lr=0.01),
+                   dataclasses.replace(ddqn.Args(), gamma=0.9))
     batch = (torch.randn(8, 4), torch.randint(0, 2, (8,)), torch.randn(8), torch.randn(8, 4), torch.zeros(8))
     with torch.no_grad():
         targets = ddqn.td_target(batch[2], batch[4], target_network(batch[3]), 0.9, q_network(batch[3]))
         q_taken = q_network(batch[0]).gather(1, batch[1].unsqueeze(1)).squeeze(1)
-    loss, q_mean = ddqn.gradient_step(q_network, target_network, optimizer, batch, 0.9, double_q=True)
-    torch.testing.assert_close(loss, torch.mean((q_taken - targets) ** 2))
-    torch.testing.assert_close(q_mean, q_taken.mean())
-    again, _ = ddqn.gradient_step(q_network, target_network, optimizer, batch, 0.9, double_q=True)
-    assert again < loss  # a small step against the gradient lowers the same batch's loss
+    stats = step(*batch)
+    torch.testing.assert_close(stats["td_loss"], torch.mean((q_taken - targets) ** 2))
+    torch.testing.assert_close(stats["q_values"], q_taken.mean())
+    assert step(*batch)["td_loss"] < stats["td_loss"]  # a small step against the gradient lowers the same batch's loss
 
 
 def test_the_gradient_step_takes_the_target_it_is_told(ddqn):
@@ -140,32 +149,42 @@ def test_the_gradient_step_takes_the_target_it_is_told(ddqn):
         network = ddqn.QNetwork(4, 2, 16)
         network.load_state_dict(q_network.state_dict())
         optimizer = torch.optim.SGD(network.parameters(), lr=0.0)  # the loss as it was, the weights left alone
-        loss, _ = ddqn.gradient_step(network, target_network, optimizer, batch, 0.9, double_q=double_q)
-        torch.testing.assert_close(loss, torch.mean((q_taken - (batch[2] + 0.9 * next_value)) ** 2))
+        args = dataclasses.replace(ddqn.Args(), gamma=0.9, double_q=double_q)
+        stats = td_step(ddqn, network, target_network, optimizer, args)(*batch)
+        torch.testing.assert_close(stats["td_loss"], torch.mean((q_taken - (batch[2] + 0.9 * next_value)) ** 2))
 
 
+def replay_batches(rng, count: int, obs_dim: int = 4, n_actions: int = 3):
+    """Random replay batches of 64 with 5% terminations."""
+    return [(torch.from_numpy(rng.normal(size=(64, obs_dim)).astype(np.float32)), torch.from_numpy(rng.integers(0, n_actions, 64)),
+             torch.from_numpy(rng.normal(size=64).astype(np.float32)), torch.from_numpy(rng.normal(size=(64, obs_dim)).astype(np.float32)),
+             torch.from_numpy((rng.random(64) < 0.05).astype(np.float32))) for _ in range(count)]
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("double_q", [True, False], ids=["double-q", "max-over-target"])
-def test_the_numpy_gradient_step_is_the_autograd_one(ddqn, double_q):
-    # 30 Adam steps on random replay batches, a LayerNorm away from the identity and 5% terminations:
-    # the same losses, mean Q-values and weights as gradient_step's
+def test_the_compiled_gradient_step_is_the_eager_one(ddqn, double_q):
+    # 30 Adam steps on random replay batches, a LayerNorm away from the identity, a target synced at
+    # step 15 in place (as the loop does): the same losses, mean Q-values and weights either way
     torch.manual_seed(0)
     q_network, target_network = ddqn.QNetwork(4, 3, 32), ddqn.QNetwork(4, 3, 32)
     with torch.no_grad():
         q_network.network[1].weight.uniform_(0.5, 1.5)
         q_network.network[1].bias.uniform_(-0.3, 0.3)
     reference, reference_target = copy.deepcopy(q_network), copy.deepcopy(target_network)
-    learner = ddqn.NumpyQLearner(q_network, target_network, torch.optim.Adam(q_network.parameters(), lr=1e-3))
-    optimizer = torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True)
-    rng = np.random.default_rng(0)
-    for _ in range(30):
-        batch = (rng.normal(size=(64, 4)).astype(np.float32), rng.integers(0, 3, 64),
-                 rng.normal(size=64).astype(np.float32), rng.normal(size=(64, 4)).astype(np.float32),
-                 (rng.random(64) < 0.05).astype(np.float32))
-        loss, q_mean = learner.step(batch, 0.99, double_q)
-        torch_loss, torch_q_mean = ddqn.gradient_step(reference, reference_target, optimizer,
-                                                      tuple(torch.from_numpy(x) for x in batch), 0.99, double_q)
-        assert loss == pytest.approx(torch_loss.item(), rel=1e-5) and q_mean == pytest.approx(torch_q_mean.item(),
-                                                                                               rel=1e-5, abs=1e-6)
+    args = dataclasses.replace(ddqn.Args(), double_q=double_q)
+    compiled = td_step(ddqn, q_network, target_network, torch.optim.Adam(q_network.parameters(), lr=1e-3, fused=True),
+                       args, compile=True)
+    eager = td_step(ddqn, reference, reference_target, torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True),
+                    args)
+    for i, batch in enumerate(replay_batches(np.random.default_rng(0), 30)):
+        if i == 15:
+            target_network.load_state_dict(q_network.state_dict())
+            reference_target.load_state_dict(reference.state_dict())
+        stats, eager_stats = compiled(*batch), eager(*batch)
+        for name, value in eager_stats.items():
+            assert stats[name].item() == pytest.approx(value.item(), rel=1e-5, abs=1e-6), name
+    assert compiled.compiled is not None
     for mine, theirs in zip(q_network.parameters(), reference.parameters()):
         np.testing.assert_allclose(mine.detach().numpy(), theirs.detach().numpy(), atol=1e-5)
 
@@ -272,19 +291,58 @@ def test_epsilon_decays_once_per_episode_in_the_loop(ddqn, tmp_path):
 
 
 def test_the_loop_takes_the_target_double_q_names(ddqn, tmp_path, monkeypatch):
-    # on the CPU the loop's gradient steps are the numpy learner's
+    # eager, every gradient step calls the script's td_loss (compiled, only its tracing would)
     told = []
-    step = ddqn.NumpyQLearner.step
+    td_loss = ddqn.td_loss
 
-    def recorded(*arguments, **keywords):
-        told.append(inspect.signature(step).bind(*arguments, **keywords).arguments["double_q"])
-        return step(*arguments, **keywords)
+    def recorded(q_network, target_network, args, *batch):
+        told.append(args.double_q)
+        return td_loss(q_network, target_network, args, *batch)
 
-    monkeypatch.setattr(ddqn.NumpyQLearner, "step", recorded)
+    monkeypatch.setattr(ddqn, "td_loss", recorded)
     for flag, double_q in [("--double-q", True), ("--no-double-q", False)]:
         told.clear()
-        summary = ddqn.main(loop_args(ddqn, tmp_path / flag, flag))
+        summary = ddqn.main(loop_args(ddqn, tmp_path / flag, flag, "--no-compile"))
         assert told == [double_q] * summary["gradient_steps"] and told
+
+
+@pytest.mark.slow
+def test_a_q_network_without_layer_norm_and_a_huber_loss_train_as_written(ddqn, tmp_path, monkeypatch, capsys):
+    # the default run (compiled, on the CPU) learns with the script's network and loss as they stand
+    def weights(summary):
+        return torch.cat([p.detach().ravel() for p in summary["objects"]["q_network"].parameters()])
+
+    plain = ddqn.main(loop_args(ddqn, tmp_path / "plain"))
+
+    class PlainQNetwork(torch.nn.Module):
+        def __init__(self, obs_dim, n_actions, hidden_size):
+            super().__init__()
+            self.network = torch.nn.Sequential(torch.nn.Linear(obs_dim, hidden_size), torch.nn.ReLU(),
+                                               torch.nn.Linear(hidden_size, n_actions))
+
+        def forward(self, x):
+            return self.network(x)
+
+    def huber_loss(q_network, target_network, args, obs, actions, rewards, next_obs, terminations):
+        with torch.no_grad():
+            targets = ddqn.td_target(rewards, terminations, target_network(next_obs), args.gamma, q_network(next_obs))
+        q_taken = q_network(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
+        loss = torch.nn.functional.smooth_l1_loss(q_taken, targets)
+        return loss, {"td_loss": loss.detach(), "q_values": q_taken.detach().mean()}
+
+    monkeypatch.setattr(ddqn, "QNetwork", PlainQNetwork)
+    no_norm = ddqn.main(loop_args(ddqn, tmp_path / "no-norm", "--save-model"))
+    assert "in torch" not in capsys.readouterr().err  # acting derived from the new layers, and agreed
+    assert set(no_norm["objects"]["q_network"].state_dict()) == {"network.0.weight", "network.0.bias",
+                                                                 "network.2.weight", "network.2.bias"}
+    assert len(weights(no_norm)) != len(weights(plain))
+    mse = weights(no_norm)
+    monkeypatch.setattr(ddqn, "td_loss", huber_loss)
+    huber = ddqn.main(loop_args(ddqn, tmp_path / "huber"))
+    assert not torch.allclose(weights(huber), mse)
+    # the same Huber run with the eager update: the compiled one took the same steps
+    eager = ddqn.main(loop_args(ddqn, tmp_path / "huber-eager", "--no-compile"))
+    torch.testing.assert_close(weights(huber), weights(eager), atol=1e-5, rtol=1e-4)
 
 
 def test_the_run_flags_take_effect(ddqn, tmp_path):

@@ -4,6 +4,7 @@ rollout on a hand-countable environment, the CLI, the TensorBoard file and one l
 import copy
 import dataclasses
 import errno
+import functools
 import glob
 import json
 import os
@@ -20,7 +21,7 @@ from torch.utils.tensorboard import SummaryWriter
 from cleanrl_style.plumbing import training
 from cleanrl_style.plumbing.checkpoints import read_checkpoint, read_file
 from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
-from cleanrl_style.plumbing.numpy_nets import FlatAdam, linear_layers
+from cleanrl_style.plumbing.gradients import GradientStep
 from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_ENV_ID, INFINITE_REWARD_ENV_ID, ROOT,
                      assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
                      assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run, assert_a_raising_env_stops_the_run,
@@ -201,6 +202,12 @@ def batch_of_the_agents_own(ppo, agent, size=16, advantages=None):
     return obs, actions, logprobs, advantages, torch.randn(size, generator=generator)
 
 
+def ppo_step(ppo, agent, optimizer, args, compile=False) -> GradientStep:
+    """The script's update step on its own loss, as main builds it."""
+    return GradientStep(functools.partial(ppo.ppo_loss, agent, args), agent, optimizer, args.max_grad_norm,
+                        compile=compile, dynamic_batch=True)
+
+
 def adam_steps(optimizer) -> int:
     return int(next(iter(optimizer.state.values()))["step"])
 
@@ -214,7 +221,8 @@ def test_an_update_takes_epochs_times_minibatches_steps_unless_the_kl_stops_it(p
     agent = ppo.Agent(3, 2, 8)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-2)
     args = dataclasses.replace(ppo.Args(), update_epochs=epochs, num_minibatches=minibatches, target_kl=target_kl)
-    ppo.update_agent(agent, optimizer, batch_of_the_agents_own(ppo, agent), args, np.random.default_rng(0))
+    ppo.update_agent(ppo_step(ppo, agent, optimizer, args), batch_of_the_agents_own(ppo, agent), args,
+                     np.random.default_rng(0))
     assert adam_steps(optimizer) == steps
 
 
@@ -226,7 +234,7 @@ def test_advantages_are_normalised_per_minibatch_when_asked(ppo):
     batch = batch_of_the_agents_own(ppo, agent, advantages=advantages)
     for norm_adv, expected in [(False, -advantages.mean().item()), (True, 0.0)]:
         args = dataclasses.replace(ppo.Args(), update_epochs=1, num_minibatches=1, norm_adv=norm_adv)
-        stats = ppo.update_agent(agent, torch.optim.SGD(agent.parameters(), lr=0.0), batch, args,
+        stats = ppo.update_agent(ppo_step(ppo, agent, torch.optim.SGD(agent.parameters(), lr=0.0), args), batch, args,
                                  np.random.default_rng(0))
         assert stats["policy_loss"] == pytest.approx(expected, abs=1e-5)
 
@@ -238,8 +246,8 @@ def test_the_gradient_is_clipped_to_max_grad_norm(ppo):
         agent = ppo.Agent(3, 2, 8)
         before = torch.cat([p.detach().clone().ravel() for p in agent.parameters()])
         args = dataclasses.replace(ppo.Args(), update_epochs=1, num_minibatches=1, max_grad_norm=max_grad_norm)
-        ppo.update_agent(agent, torch.optim.SGD(agent.parameters(), lr=1.0), batch_of_the_agents_own(ppo, agent), args,
-                         np.random.default_rng(0))
+        ppo.update_agent(ppo_step(ppo, agent, torch.optim.SGD(agent.parameters(), lr=1.0), args),
+                         batch_of_the_agents_own(ppo, agent), args, np.random.default_rng(0))
         moved = (torch.cat([p.detach().ravel() for p in agent.parameters()]) - before).norm().item()
         assert moved == pytest.approx(0.05, rel=1e-4) if max_grad_norm else moved > 0.5
 
@@ -254,30 +262,31 @@ def random_batch(agent, rng: np.random.Generator, size: int, obs_dim: int, n_act
     return obs, actions, old_logprobs, rng.normal(size=size).astype(np.float32), rng.normal(size=size).astype(np.float32)
 
 
-@pytest.mark.parametrize("norm_adv", [False, True], ids=["raw-advantages", "norm-adv"])
-def test_the_numpy_gradient_is_autograds(ppo, norm_adv):
-    args = dataclasses.replace(ppo.Args(), update_epochs=1, num_minibatches=1, norm_adv=norm_adv, ent_coef=0.05,
-                               vf_coef=0.7)
+def test_the_loss_is_the_clipped_surrogate_plus_the_weighted_value_loss_minus_the_entropy(ppo):
+    # one minibatch computed by hand from the agent's own outputs: ent_coef 0.5 against 0 moves the loss
+    # by 0.5 times the mean entropy, vf_coef 0.7 weighs the MSE
     torch.manual_seed(0)
-    agent = ppo.Agent(8, 4, 32)
-    reference = copy.deepcopy(agent)
-    FlatAdam(torch.optim.Adam(agent.parameters()))  # the gradients into a flat buffer, as the script has them
-    batch = random_batch(agent, np.random.default_rng(0), 256, 8, 4)
-    stats = ppo.numpy_policy_step(linear_layers(agent.actor), linear_layers(agent.critic), batch, args)
-    # update_agent's one step leaves its loss's gradient in .grad (an SGD of lr 0 moves nothing)
-    torch_stats = ppo.update_agent(reference, torch.optim.SGD(reference.parameters(), lr=0.0),
-                                   tuple(torch.from_numpy(x) for x in batch), args, np.random.default_rng(0))
-    assert 0.1 < stats["clipfrac"] < 0.9  # both branches of the min carry rows
-    for name, value in torch_stats.items():
-        assert float(stats[name]) == pytest.approx(value, rel=1e-5, abs=1e-6), name
-    for mine, theirs in zip(agent.parameters(), reference.parameters()):
-        np.testing.assert_allclose(mine.grad.numpy(), theirs.grad.numpy(), atol=1e-5)
+    agent = ppo.Agent(3, 2, 8)
+    obs, actions, logprobs, advantages, returns = batch_of_the_agents_own(ppo, agent)
+    with torch.no_grad():
+        probs = torch.softmax(agent.actor(obs), -1)
+        entropy = -(probs * probs.log()).sum(-1).mean()
+        mse = ((agent.critic(obs)[:, 0] - returns) ** 2).mean()
+    for ent_coef, vf_coef in [(0.0, 0.5), (0.5, 0.5), (0.5, 0.7)]:
+        args = dataclasses.replace(ppo.Args(), ent_coef=ent_coef, vf_coef=vf_coef)
+        loss, stats = ppo.ppo_loss(agent, args, obs, actions, logprobs, advantages, returns)
+        # the ratio is 1 on the agent's own log-probabilities: the surrogate is -mean(A)
+        expected = -advantages.mean() + vf_coef * mse - ent_coef * entropy
+        assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+        assert stats["entropy"].item() == pytest.approx(entropy.item(), rel=1e-5)
+        assert stats["approx_kl"].item() == pytest.approx(0.0, abs=1e-6) and stats["clipfrac"].item() == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset, minibatches, adam_steps_per_update", [("lunarlander-fast", 8, 80), ("lunarlander", 1, 30)])
-def test_the_numpy_update_is_the_autograd_update(ppo, preset, minibatches, adam_steps_per_update):
+def test_the_compiled_update_is_the_eager_update(ppo, preset, minibatches, adam_steps_per_update):
     # lunarlander-fast's update (8 minibatches x 10 epochs, normalised advantages, the norm clip) and the
-    # report's (K=30 full-batch epochs on raw advantages), each also with a KL stop
+    # report's (K=30 full-batch epochs on raw advantages), each also with a KL stop, from the same state
     for target_kl in (None, 0.02):
         args = dataclasses.replace(ppo.PRESETS[preset].args, target_kl=target_kl)
         torch.manual_seed(0)
@@ -285,22 +294,111 @@ def test_the_numpy_update_is_the_autograd_update(ppo, preset, minibatches, adam_
         reference = copy.deepcopy(agent)
         groups = lambda a: [{"params": a.actor.parameters(), "lr": args.actor_learning_rate},  # noqa: E731
                             {"params": a.critic.parameters(), "lr": args.critic_learning_rate}]
-        adam, optimizer = FlatAdam(torch.optim.Adam(groups(agent), fused=True)), torch.optim.Adam(groups(reference),
-                                                                                                     fused=True)
-        batch = random_batch(agent, np.random.default_rng(1), args.update_timesteps, 8, 4)
-        actor, critic = linear_layers(agent.actor), linear_layers(agent.critic)
-        stats = ppo.numpy_update_agent(lambda mb: ppo.numpy_policy_step(actor, critic, mb, args), adam, batch, args,
+        optimizer, eager_optimizer = torch.optim.Adam(groups(agent), fused=True), torch.optim.Adam(groups(reference),
+                                                                                                   fused=True)
+        batch = tuple(torch.from_numpy(x) for x in random_batch(agent, np.random.default_rng(1), args.update_timesteps, 8, 4))
+        step = ppo_step(ppo, agent, optimizer, args, compile=True)
+        stats = ppo.update_agent(step, batch, args, np.random.default_rng(2))
+        eager_stats = ppo.update_agent(ppo_step(ppo, reference, eager_optimizer, args), batch, args,
                                        np.random.default_rng(2))
-        torch_stats = ppo.update_agent(reference, optimizer, tuple(torch.from_numpy(x) for x in batch), args,
-                                       np.random.default_rng(2))
-        steps = adam_steps(optimizer)
+        assert step.compiled is not None  # it did compile
+        steps = adam_steps(eager_optimizer)
         # the KL stop is checked after each epoch's minibatches, so it stops on a whole epoch
         stopped = minibatches <= steps < adam_steps_per_update and steps % minibatches == 0
-        assert adam_steps(adam.optimizer) == steps and (steps == adam_steps_per_update if target_kl is None else stopped)
-        for name, value in torch_stats.items():
+        assert adam_steps(optimizer) == steps and (steps == adam_steps_per_update if target_kl is None else stopped)
+        for name, value in eager_stats.items():
             assert stats[name] == pytest.approx(value, rel=1e-4, abs=1e-5), name
         for mine, theirs in zip(agent.parameters(), reference.parameters()):
             np.testing.assert_allclose(mine.detach().numpy(), theirs.detach().numpy(), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_the_update_compiles_once_whatever_the_batch_size_learning_rate_and_kl_stop(ppo):
+    # batches of 900 real steps less the autoreset ones, so minibatches of varying and uneven sizes,
+    # learning rates that anneal, a KL stop that ends some updates early: one graph for all
+    args = dataclasses.replace(ppo.PRESETS["lunarlander-fast"].args, target_kl=0.01, anneal_lr=True)
+    torch.manual_seed(0)
+    agent = ppo.Agent(8, 4, 16)  # a width no other test compiles, so that this process compiles it here
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    step = ppo_step(ppo, agent, optimizer, args, compile=True)
+    rng = np.random.default_rng(0)
+    for update, size in enumerate([900, 897, 893, 899, 881]):
+        optimizer.param_groups[0]["lr"] = 1e-3 * (1 - update / 5)
+        ppo.update_agent(step, tuple(torch.from_numpy(x) for x in random_batch(agent, rng, size, 8, 4)), args, rng)
+    assert step.compiles == 1
+
+
+@pytest.mark.slow
+def test_a_replaced_policy_loss_changes_what_a_run_learns(ppo, tmp_path, monkeypatch):
+    # the run's default update (compiled, on the CPU) is the script's ppo_loss: a surrogate replaced in
+    # the script, or another value weight, gives other weights after the first update
+    def run(name, *flags):
+        args = cli_args(ppo, ["cartpole", "--runs-dir", str(tmp_path / name), "--total-timesteps", "256",
+                              "--update-timesteps", "128", "--update-epochs", "2", *flags])
+        assert args.compile
+        return torch.cat([p.detach().ravel() for p in ppo.main(args)["objects"]["agent"].parameters()])
+
+    plain, weighted = run("plain"), run("vf-coef", "--vf-coef", "2.0")
+    # a surrogate that pushes up every action taken, whatever its advantage
+    monkeypatch.setattr(ppo, "clipped_policy_loss", lambda ratio, advantages, clip_coef: -(ratio * advantages.abs()).mean())
+    replaced = run("replaced")
+    assert not torch.allclose(plain, weighted) and not torch.allclose(plain, replaced)
+    monkeypatch.undo()
+    assert torch.equal(run("plain-again"), plain)  # the same run again is the same run
+
+
+@pytest.mark.slow
+def test_an_mlp_with_relu_trains_acts_and_saves_with_relu(ppo, tmp_path, monkeypatch, capsys):
+    def relu_mlp(in_dim, out_dim, hidden_size):
+        return torch.nn.Sequential(torch.nn.Linear(in_dim, hidden_size), torch.nn.ReLU(),
+                                   torch.nn.Linear(hidden_size, hidden_size), torch.nn.ReLU(),
+                                   torch.nn.Linear(hidden_size, out_dim))
+
+    monkeypatch.setattr(ppo, "mlp", relu_mlp)
+    args = cli_args(ppo, ["cartpole", "--runs-dir", str(tmp_path), "--total-timesteps", "256", "--update-timesteps",
+                          "128", "--update-epochs", "2", "--save-model"])
+    summary = ppo.main(args)
+    assert "in torch" not in capsys.readouterr().err  # the numpy forward was derived and agreed
+    agent = summary["objects"]["agent"]
+    assert isinstance(agent.actor[1], torch.nn.ReLU)
+    obs = np.random.default_rng(0).normal(0, 2, size=(64, 4)).astype(np.float32)
+    actions, logprobs, values = ppo.NumpyPolicy(agent, seed=0).act(obs)
+    torch_logprobs, _, torch_values = agent.policy_and_value(torch.from_numpy(obs), torch.from_numpy(actions))
+    np.testing.assert_allclose(logprobs, torch_logprobs.detach().numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(values, torch_values.detach().numpy(), rtol=1e-5, atol=1e-6)
+    saved, _ = ppo.load_agent(dataclasses.replace(args, load_model=summary["run_dir"]), 4, 2)
+    act, _ = ppo.evaluation_policy(saved, None, args, torch.device("cpu"))
+    greedy = agent.actor(torch.from_numpy(obs)).argmax(-1).numpy()
+    assert [act(o, np.random.default_rng(0)) for o in obs] == greedy.tolist()
+
+
+def test_a_layer_without_a_numpy_forward_acts_in_torch_with_one_line(ppo, capsys):
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 4, 8)
+    agent.actor[1] = torch.nn.GELU()
+    policy = ppo.NumpyPolicy(agent, seed=0)
+    assert capsys.readouterr().err == "acting with the actor in torch: GELU has no numpy forward\n"
+    obs = np.random.default_rng(1).normal(size=(64, 3)).astype(np.float32)
+    actions, logprobs, _ = policy.act(obs)
+    torch_logprobs, _, _ = agent.policy_and_value(torch.from_numpy(obs), torch.from_numpy(actions))
+    np.testing.assert_allclose(logprobs, torch_logprobs.detach().numpy(), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("first, then", [("--no-compile", "--compile"), ("--compile", "--no-compile")])
+def test_a_run_resumes_under_the_other_update(ppo, tmp_path, first, then):
+    # a checkpoint holds the agent and the optimizer, whichever update wrote it; the resumed run goes
+    # on under the one it is given, to the same budget, and learns on from the same weights
+    flags = ["cartpole", "--runs-dir", str(tmp_path), "--update-timesteps", "128", "--update-epochs", "2",
+             "--checkpoint-frequency", "256"]
+    paused = ppo.main(cli_args(ppo, [*flags, "--total-timesteps", "768", "--pause-at-step", "256", first]))
+    assert 256 <= paused["global_step"] < 768 and paused["failure"] is None
+    saved = read_checkpoint(paused["run_dir"], "ppo.py")[0]
+    resumed_args = cli_args(ppo, ["--resume", paused["run_dir"], then, "--pause-at-step", "0"])
+    assert resumed_args.compile == (then == "--compile")
+    resumed = ppo.main(resumed_args)
+    assert resumed["global_step"] >= 768 and resumed["updates"] > paused["updates"] and resumed["failure"] is None
+    assert not torch.equal(resumed["objects"]["agent"].actor[0].weight, saved["agent"]["actor.0.weight"])
 
 
 # --- the rollout on a hand-countable environment -------------------------------------------

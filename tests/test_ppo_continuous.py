@@ -4,6 +4,7 @@ in test_ppo.py; here they are checked to agree."""
 
 import copy
 import dataclasses
+import functools
 import json
 import os
 
@@ -14,7 +15,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
-from cleanrl_style.plumbing.numpy_nets import FlatAdam, linear_layers
+from cleanrl_style.plumbing.gradients import GradientStep
 from helpers import (COMMON_BAD_INPUTS, CONTINUOUS_CHOICE_ENV_ID, FAILING_CONTINUOUS_ENV_ID,
                      assert_a_bad_checkpoint_falls_back_or_is_refused, assert_a_killed_learner_takes_its_workers,
                      assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run, assert_a_raising_env_stops_the_run,
@@ -236,13 +237,14 @@ def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo_continuous, tmp_pa
     assert_gone(descendants(os.getpid()))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learn_std", [False, True], ids=["scheduled-std", "learned-std"])
-def test_the_numpy_update_is_the_autograd_update(ppo_continuous, learn_std):
-    # bipedalwalker-fast's update on a random batch, with the norm clip and normalised advantages;
-    # the gradient of one step (an SGD of lr 0 leaves autograd's in .grad), then the whole update
+def test_the_compiled_update_is_the_eager_update(ppo_continuous, learn_std):
+    # bipedalwalker-fast's update on a random batch, with the norm clip, normalised advantages and an
+    # entropy bonus, from the same state: the same statistics and weights, compiled or eager
     pc = ppo_continuous
     args = dataclasses.replace(pc.PRESETS["bipedalwalker-fast"].args, learn_std=learn_std, norm_adv=True,
-                               max_grad_norm=0.5, ent_coef=0.01)
+                               max_grad_norm=0.5, ent_coef=0.01, update_timesteps=2048, num_minibatches=8)
     torch.manual_seed(0)
     agent = pc.Agent(6, 2, 32, learn_std, 0.5)
     reference = copy.deepcopy(agent)
@@ -251,30 +253,22 @@ def test_the_numpy_update_is_the_autograd_update(ppo_continuous, learn_std):
         return [{"params": list(a.actor.parameters()) + ([a.log_std] if learn_std else []),
                  "lr": args.actor_learning_rate}, {"params": a.critic.parameters(), "lr": args.critic_learning_rate}]
 
-    adam, optimizer = FlatAdam(torch.optim.Adam(groups(agent), fused=True)), torch.optim.Adam(groups(reference),
-                                                                                                 fused=True)
     rng = np.random.default_rng(0)
     n = args.update_timesteps
     obs, actions = rng.normal(size=(n, 6)).astype(np.float32), rng.normal(0, 0.6, size=(n, 2)).astype(np.float32)
     with torch.no_grad():
         logprobs, _, _ = agent.policy_and_value(torch.from_numpy(obs), torch.from_numpy(actions), 0.5)
-    batch = (obs, actions, (logprobs.numpy() + rng.normal(0, 0.3, n)).astype(np.float32),
-             rng.normal(size=n).astype(np.float32), rng.normal(size=n).astype(np.float32))
-    actor, critic = linear_layers(agent.actor[0]), linear_layers(agent.critic)
-    log_std = (agent.log_std.detach().numpy(), agent.log_std.grad.numpy()) if learn_std else None
-    one_step = dataclasses.replace(args, update_epochs=1, num_minibatches=1, max_grad_norm=None)
-    stats = pc.numpy_policy_step(actor, critic, log_std, batch, one_step, 0.5)
-    pc.update_agent(reference, torch.optim.SGD(reference.parameters(), lr=0.0), tuple(torch.from_numpy(x) for x in batch),
-                    one_step, np.random.default_rng(0), 0.5)
-    assert 0.1 < stats["clipfrac"] < 0.9
-    for mine, theirs in zip(agent.parameters(), reference.parameters()):
-        np.testing.assert_allclose(mine.grad.numpy(), theirs.grad.numpy(), atol=1e-5)
-    stats = pc.numpy_update_agent(lambda mb: pc.numpy_policy_step(actor, critic, log_std, mb, args, 0.5), adam, batch,
-                                  args, np.random.default_rng(1))
-    torch_stats = pc.update_agent(reference, optimizer, tuple(torch.from_numpy(x) for x in batch), args,
-                                  np.random.default_rng(1), 0.5)
-    for name, value in torch_stats.items():
-        assert stats[name] == pytest.approx(value, rel=1e-4, abs=1e-5), name
+    batch = tuple(torch.from_numpy(x) for x in (obs, actions, (logprobs.numpy() + rng.normal(0, 0.3, n)).astype(np.float32),
+                                                rng.normal(size=n).astype(np.float32), rng.normal(size=n).astype(np.float32)))
+    stats = {}
+    for name, network, compile in [("compiled", agent, True), ("eager", reference, False)]:
+        step = GradientStep(functools.partial(pc.ppo_loss, network, args), network,
+                            torch.optim.Adam(groups(network), fused=True), args.max_grad_norm, compile=compile,
+                            dynamic_batch=True)
+        stats[name] = pc.update_agent(step, batch, args, np.random.default_rng(1), torch.tensor(0.5))
+    assert 0.0 < stats["eager"]["clipfrac"] < 1.0
+    for name, value in stats["eager"].items():
+        assert stats["compiled"][name] == pytest.approx(value, rel=1e-4, abs=1e-5), name
     for mine, theirs in zip(agent.parameters(), reference.parameters()):
         np.testing.assert_allclose(mine.detach().numpy(), theirs.detach().numpy(), atol=1e-5)
 

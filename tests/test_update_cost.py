@@ -13,11 +13,11 @@ def test_quick_mode_times_each_optimizer_and_writes_the_table(tmp_path):
     rows = update_cost.main(update_cost.Config(quick=True, output=output))
     assert [row["case"] for row in rows] == ["ddqn:cartpole", "ddqn:cartpole-fast", "ppo:lunarlander-fast"]
     for row in rows:
-        assert all(row[f"{name}_ms"] > 0 for name in [*update_cost.OPTIMIZERS, "numpy"]), row
+        assert row["eager_ms"] > 0 and row["eager_first_s"] > 0 and row["updates_per_run"] > 0, row
     with open(output + ".json") as f:
         assert json.load(f) == rows
     table = open(output + ".md").read()
-    assert "| ppo:lunarlander-fast |" in table and "fused/loop" in table and "numpy/fused" in table
+    assert "| ppo:lunarlander-fast |" in table and "| case | eager |" in table
 
 
 def test_an_unknown_preset_is_one_line(capsys):

@@ -24,9 +24,10 @@ from gymnasium.wrappers.utils import RunningMeanStd
 from cleanrl_style.plumbing.runfolder import MODEL_SUFFIX
 
 CHECKPOINT = "checkpoint.pt"
-# the flags a resumed run may change: its budgets, its outputs, its threads (those its Args have)
+# the flags a resumed run may change: its budgets, its outputs, its threads, whether its update is compiled
+# (those its Args have)
 RESUMABLE = ("total_timesteps", "total_episodes", "checkpoint_frequency", "eval_episodes", "eval_stochastic",
-             "save_model", "capture_video", "torch_threads", "runs_dir", "resume", "pause_at_step")
+             "save_model", "capture_video", "compile", "torch_threads", "runs_dir", "resume", "pause_at_step")
 
 
 class CheckpointError(ValueError):

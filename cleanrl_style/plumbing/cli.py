@@ -28,6 +28,8 @@ class RunFlags:
     """set `torch.backends.cudnn.deterministic`"""
     cuda: bool = False
     """train on CUDA when it is present (small networks train faster on the CPU)"""
+    compile: bool = True
+    """compile the update from the script's loss with torch.compile (the faster on the CPU here); off: eager autograd"""
     torch_threads: int = 1
     """threads of torch and of numpy's BLAS; one is fastest for these small networks on a 2-core machine"""
     runs_dir: str = "runs"

@@ -314,3 +314,25 @@ def run_worker(target, connection, control: Control, parent_pid: int, args: tupl
             pass
     finally:
         control.done[0] = 1
+
+
+class ReplayShared:
+    """DDQN's --pipeline: a collector process steps the envs into the replay memory, shared with the
+    learner; each waits when it runs ahead, the learner when it took the gradient steps due, the collector
+    when more than a vector step's worth are due. They also share the counters that make stored
+    transitions visible, the weights, the episodes, the collector's seconds, and its checkpoint state
+    (its random `streams`, by name, and which envs autoreset next)."""
+
+    def __init__(self, num_envs: int, network: nn.Module, rb, restored: dict | None, streams: tuple[str, ...]):
+        restored = restored or {"global_step": 0, "gradient_steps": 0, "episodes": {"returns": []}}
+        self.counters = SharedCounters(global_step=restored["global_step"], learning_from=restored.get("learning_from", -1),
+                                       buffer_pos=rb.pos, buffer_size=rb.size, gradient_steps=restored["gradient_steps"])
+        self.weights = SharedWeights(network, restored["gradient_steps"])
+        self.episodes = SharedEpisodes(num_envs, finished=len(restored["episodes"]["returns"]))
+        self.phase_seconds = shared_zeros(2, np.float64)  # the collector's, in the env and in acting
+        self.streams, self.autoreset = SharedStreams(*streams), shared_zeros(num_envs, bool)
+
+    def write_acting(self, streams: dict[str, np.random.Generator], autoreset: np.ndarray) -> None:
+        """In the collector: what only it knows, for the learner's checkpoint."""
+        self.streams.write(streams)
+        self.autoreset[:] = autoreset

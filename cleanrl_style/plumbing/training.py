@@ -57,7 +57,7 @@ def seed_everything(args) -> torch.device:
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.torch_threads)
-    threadpool_limits(args.torch_threads, user_api="blas")  # numpy's gradient steps (plumbing.numpy_nets)
+    threadpool_limits(args.torch_threads, user_api="blas")  # numpy's acting (plumbing.numpy_nets)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
     if args.cuda and device.type == "cpu":
         print("CUDA is not available; training on the CPU", file=sys.stderr)

@@ -1,0 +1,103 @@
+"""Tests of cleanrl_style/plumbing/gradients.py: one optimizer step on a loss, eager or compiled, on
+hand-built cases; the compiled step against the eager one; the count of compiles; the fall-back to
+eager where compiling fails."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+from cleanrl_style.plumbing import gradients
+from cleanrl_style.plumbing.gradients import GradientStep
+
+
+def linear_loss(network: nn.Linear):
+    """loss(x) = sum(w . x) + b over the rows: its gradient is (sum of x, number of rows)."""
+    def loss(x):
+        value = network(x).sum()
+        return value, {"loss": value.detach()}
+    return loss
+
+
+@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["eager", "compiled"])
+def test_one_sgd_step_moves_the_weights_by_the_gradient(compile):
+    network = nn.Linear(3, 1)
+    with torch.no_grad():
+        network.weight.copy_(torch.tensor([[1.0, 2.0, 3.0]]))
+        network.bias.fill_(0.5)
+    step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=0.1), compile=compile)
+    x = torch.tensor([[1.0, 0.0, 2.0], [3.0, 1.0, 0.0]])
+    stats = step(x)
+    assert stats["loss"].item() == pytest.approx(1 + 6 + 3 + 2 + 2 * 0.5)
+    torch.testing.assert_close(network.weight, torch.tensor([[1.0 - 0.4, 2.0 - 0.1, 3.0 - 0.2]]))
+    torch.testing.assert_close(network.bias, torch.tensor([0.5 - 0.2]))
+
+
+@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["eager", "compiled"])
+def test_the_gradient_is_clipped_to_its_global_norm(compile):
+    # gradient (4, 1, 2 | 2): norm 5, clipped to 1, so SGD of lr 1 moves the weights by gradient / 5
+    network = nn.Linear(3, 1)
+    before = [p.detach().clone() for p in network.parameters()]
+    step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=1.0),
+                        max_grad_norm=1.0, compile=compile)
+    step(torch.tensor([[1.0, 0.0, 2.0], [3.0, 1.0, 0.0]]))
+    moved = torch.cat([(b - p.detach()).ravel() for b, p in zip(before, network.parameters())])
+    torch.testing.assert_close(moved, torch.tensor([4.0, 1.0, 2.0, 2.0]) / 5, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_adam_steps_are_the_eager_ones_and_compile_once_over_batch_sizes():
+    # a network of tanh and LayerNorm, Adam on two groups, minibatches of changing size: the same
+    # weights after 12 steps, in one graph
+    torch.manual_seed(0)
+
+    def network():
+        torch.manual_seed(0)
+        return nn.Sequential(nn.Linear(4, 24), nn.LayerNorm(24), nn.Tanh(), nn.Linear(24, 2))
+
+    def mse(net):
+        def loss(x, y):
+            value = ((net(x) - y) ** 2).mean()
+            return value, {"loss": value.detach()}
+        return loss
+
+    nets, steps = [network(), network()], []
+    for net, compile in zip(nets, [True, False]):
+        optimizer = torch.optim.Adam([{"params": net[:2].parameters(), "lr": 1e-2},
+                                      {"params": net[3].parameters(), "lr": 3e-3}], fused=True)
+        steps.append(GradientStep(mse(net), net, optimizer, max_grad_norm=0.5, compile=compile, dynamic_batch=True))
+    rng = np.random.default_rng(0)
+    for size in [64, 63, 61, 64, 17, 40, 64, 63, 2, 64, 50, 33]:
+        x, y = (torch.from_numpy(rng.normal(size=(size, d)).astype(np.float32)) for d in (4, 2))
+        compiled, eager = steps[0](x, y), steps[1](x, y)
+        assert compiled["loss"].item() == pytest.approx(eager["loss"].item(), rel=1e-5)
+    for mine, theirs in zip(*(net.parameters() for net in nets)):
+        torch.testing.assert_close(mine, theirs, atol=1e-5, rtol=1e-4)
+    assert steps[0].compiles == 1 and steps[1].compiles == 0
+
+
+@pytest.mark.slow
+def test_the_first_compiled_step_prints_its_compile_time_once(capsys):
+    torch.manual_seed(0)
+    network = nn.Linear(7, 3)  # a shape no other test compiles
+    step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=0.1), compile=True,
+                        name="the update")
+    for _ in range(3):
+        step(torch.ones(2, 7))
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and err.startswith("compiling the update: ") and err.endswith(" s\n")
+    assert step.compile_seconds == pytest.approx(float(err.split(": ")[1][:-3]), abs=0.05)
+
+
+def test_a_compile_that_fails_goes_on_eager_with_one_line(monkeypatch, capsys):
+    def failing(*arguments):
+        raise RuntimeError("no C++ compiler found\nand more")
+
+    monkeypatch.setattr(gradients, "COMPILED", failing)
+    network = nn.Linear(3, 1)
+    step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=0.1), compile=True)
+    before = network.weight.detach().clone()
+    step(torch.ones(2, 3))
+    assert capsys.readouterr().err == "cannot compile the update (RuntimeError: no C++ compiler found); training eager\n"
+    assert step.compiled is None
+    torch.testing.assert_close(network.weight, before - 0.2)  # the eager step was taken instead
