@@ -173,14 +173,14 @@ def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
                rng.normal(size=(100, obs_dim)).astype(np.float32), rng.random(100) < 0.05)
     q_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
     target_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
-    step = GradientStep(functools.partial(script.td_loss, q_network, target_network, args), q_network,
-                        torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True),
-                        compile=args.compile)
+    gradient_step = GradientStep(functools.partial(script.td_loss, q_network, target_network, args), q_network,
+                                 torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True),
+                                 compile=args.compile)
     bare_network = script.QNetwork(obs_dim, n_actions, args.hidden_size)
     optimizer = torch.optim.Adam(bare_network.parameters(), lr=args.learning_rate, fused=True)
 
     def full_step():
-        step(*(torch.from_numpy(x) for x in rb.sample(args.batch_size)))
+        gradient_step(*(torch.from_numpy(x) for x in rb.sample(args.batch_size)))
 
     x = torch.randn(args.batch_size, obs_dim)
     a = torch.randint(0, n_actions, (args.batch_size, 1))

@@ -3,9 +3,9 @@
 The report's estimator: y = r + gamma * (1 - terminated) * Q_target(s', argmax_a Q(s', a)), the MSE to
 Q(s, a) on replay batches, a gradient step every f environment steps, the target network synced every C
 steps, and an epsilon that decays exponentially at the end of every episode. `--no-double-q` takes the
-max over the target network, as the report's pseudocode writes it. Acting runs the Q-network in numpy on
-views of its weights; the gradient steps run in torch. With --pipeline a collector process steps the envs
-into a shared replay memory while the learner takes the gradient steps, each waiting when it runs ahead.
+max over the target network, as the report's pseudocode writes it. Learning is `td_loss` over `QNetwork`
+and Adam, compiled from them (--compile) or eager; acting runs its layers in numpy, derived from the module.
+With --pipeline a collector process steps the envs into a shared replay memory beside the learner.
 
     python cleanrl_style/ddqn.py cartpole                     # a preset of the report (the default)
     python cleanrl_style/ddqn.py lunarlander --seed 3 --num-envs 4

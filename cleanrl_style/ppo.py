@@ -5,8 +5,9 @@ every `update_timesteps` steps, Monte-Carlo rewards-to-go normalised to zero mea
 A = R - V(s), then K epochs of one full-batch step on -min(r A, clip(r) A) + 0.5 MSE(V, R) -
 0.01 entropy. GAE, advantage normalisation, bootstrapping at cuts, gradient clipping,
 learning-rate annealing, a KL stop, and observation and reward normalisation are flags beyond
-the report. Acting runs the networks in numpy on views of the torch weights; with
---pipeline a collector process steps the envs while the learner updates, one update behind.
+the report. Learning is `ppo_loss` over the `Agent`'s torch modules and Adam, compiled from them
+(--compile) or eager; acting runs their layers in numpy, derived from the modules and checked
+against them. With --pipeline a collector process steps the envs while the learner updates.
 
     python cleanrl_style/ppo.py lunarlander                   # a preset of the report (the default)
     python cleanrl_style/ppo.py lunarlander-fast --seed 2

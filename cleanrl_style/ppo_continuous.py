@@ -6,9 +6,10 @@ the actor's mean squashed by tanh and a diagonal Gaussian whose std is lowered o
 Monte-Carlo rewards-to-go normalised to zero mean and unit std, A = R - V(s), then K epochs of
 one full-batch step on -min(r A, clip(r) A) + 0.5 MSE(V, R) - 0.01 entropy. GAE, advantage
 normalisation, bootstrapping at cuts, gradient clipping, learning-rate annealing, a KL stop,
-observation and reward normalisation and a learned std are flags beyond the report. Acting runs
-the networks in numpy on views of the torch weights; with --pipeline a collector process steps
-the envs while the learner updates, one update behind.
+observation and reward normalisation and a learned std are flags beyond the report. Learning is
+`ppo_loss` over the `Agent`'s torch modules and Adam, compiled from them (--compile) or eager;
+acting runs their layers in numpy, derived from the modules and checked against them. With
+--pipeline a collector process steps the envs while the learner updates, one update behind.
 
     python cleanrl_style/ppo_continuous.py bipedalwalker       # a preset of the report (the default)
     python cleanrl_style/ppo_continuous.py bipedalwalker-fast --seed 2

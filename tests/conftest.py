@@ -4,6 +4,7 @@ import signal
 
 import pytest
 
+from cleanrl_style.plumbing.gradients import GradientStep
 from helpers import register_test_envs
 
 DEFAULT_LEARNING_SEEDS = "1"
@@ -45,6 +46,19 @@ def sigterm_handler_kept():
     before = signal.getsignal(signal.SIGTERM)
     yield
     signal.signal(signal.SIGTERM, before)
+
+
+@pytest.fixture(autouse=True)
+def eager_update_unless_compiled(request, monkeypatch):
+    """In this process, runs and steps take the eager update unless the test is marked `compiled`: most
+    tests are about what a run does, not how its gradient is computed, and the eager update takes the
+    same steps (the compiled tests compare them) without a compile for every setting a test builds.
+    Scripts run as subprocesses keep their default, the compiled update."""
+    if request.node.get_closest_marker("compiled") is None:
+        init = GradientStep.__init__
+        monkeypatch.setattr(GradientStep, "__init__",
+                            lambda self, *arguments, compile=False, **keywords: init(self, *arguments, compile=False,
+                                                                                     **keywords))
 
 
 def script(name: str):

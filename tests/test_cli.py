@@ -47,9 +47,9 @@ def test_a_preset_gives_the_defaults_and_flags_override_them():
 
 
 def test_the_run_flags_come_first_with_the_scripts_own_defaults_and_words(capsys):
-    names = [field.name for field in dataclasses.fields(Args)]
-    assert names[:14] == [field.name for field in dataclasses.fields(cli.RunFlags)]
-    assert names[14:] == ["learning_rate", "total_timesteps"]
+    names, run_flags = [field.name for field in dataclasses.fields(Args)], dataclasses.fields(cli.RunFlags)
+    assert names[:len(run_flags)] == [field.name for field in run_flags]
+    assert names[len(run_flags):] == ["learning_rate", "total_timesteps"]
     assert Args().checkpoint_frequency == 7
     with pytest.raises(SystemExit):
         cli.parse(SCRIPT, ["--help"])

@@ -161,6 +161,7 @@ def replay_batches(rng, count: int, obs_dim: int = 4, n_actions: int = 3):
              torch.from_numpy((rng.random(64) < 0.05).astype(np.float32))) for _ in range(count)]
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 @pytest.mark.parametrize("double_q", [True, False], ids=["double-q", "max-over-target"])
 def test_the_compiled_gradient_step_is_the_eager_one(ddqn, double_q):
@@ -306,6 +307,7 @@ def test_the_loop_takes_the_target_double_q_names(ddqn, tmp_path, monkeypatch):
         assert told == [double_q] * summary["gradient_steps"] and told
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 def test_a_q_network_without_layer_norm_and_a_huber_loss_train_as_written(ddqn, tmp_path, monkeypatch, capsys):
     # the default run (compiled, on the CPU) learns with the script's network and loss as they stand
@@ -789,6 +791,7 @@ def test_cartpole_bars_lie_below_every_measured_seed():
     assert_bars_below_every_measured_seed("ddqn:cartpole-fast", CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 def test_cartpole_fast_preset_learns(ddqn, tmp_path, learning_seed):
     summary = ddqn.main(*ddqn.cli(["cartpole-fast", "--seed", str(learning_seed), "--runs-dir", str(tmp_path)]))

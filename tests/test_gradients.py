@@ -19,6 +19,7 @@ def linear_loss(network: nn.Linear):
     return loss
 
 
+@pytest.mark.compiled
 @pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["eager", "compiled"])
 def test_one_sgd_step_moves_the_weights_by_the_gradient(compile):
     network = nn.Linear(3, 1)
@@ -33,6 +34,7 @@ def test_one_sgd_step_moves_the_weights_by_the_gradient(compile):
     torch.testing.assert_close(network.bias, torch.tensor([0.5 - 0.2]))
 
 
+@pytest.mark.compiled
 @pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["eager", "compiled"])
 def test_the_gradient_is_clipped_to_its_global_norm(compile):
     # gradient (4, 1, 2 | 2): norm 5, clipped to 1, so SGD of lr 1 moves the weights by gradient / 5
@@ -45,6 +47,7 @@ def test_the_gradient_is_clipped_to_its_global_norm(compile):
     torch.testing.assert_close(moved, torch.tensor([4.0, 1.0, 2.0, 2.0]) / 5, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 def test_compiled_adam_steps_are_the_eager_ones_and_compile_once_over_batch_sizes():
     # a network of tanh and LayerNorm, Adam on two groups, minibatches of changing size: the same
@@ -76,6 +79,7 @@ def test_compiled_adam_steps_are_the_eager_ones_and_compile_once_over_batch_size
     assert steps[0].compiles == 1 and steps[1].compiles == 0
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 def test_the_first_compiled_step_prints_its_compile_time_once(capsys):
     torch.manual_seed(0)
@@ -89,6 +93,7 @@ def test_the_first_compiled_step_prints_its_compile_time_once(capsys):
     assert step.compile_seconds == pytest.approx(float(err.split(": ")[1][:-3]), abs=0.05)
 
 
+@pytest.mark.compiled
 def test_a_compile_that_fails_goes_on_eager_with_one_line(monkeypatch, capsys):
     def failing(*arguments):
         raise RuntimeError("no C++ compiler found\nand more")

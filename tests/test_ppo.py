@@ -282,6 +282,7 @@ def test_the_loss_is_the_clipped_surrogate_plus_the_weighted_value_loss_minus_th
         assert stats["approx_kl"].item() == pytest.approx(0.0, abs=1e-6) and stats["clipfrac"].item() == 0.0
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 @pytest.mark.parametrize("preset, minibatches, adam_steps_per_update", [("lunarlander-fast", 8, 80), ("lunarlander", 1, 30)])
 def test_the_compiled_update_is_the_eager_update(ppo, preset, minibatches, adam_steps_per_update):
@@ -312,6 +313,7 @@ def test_the_compiled_update_is_the_eager_update(ppo, preset, minibatches, adam_
             np.testing.assert_allclose(mine.detach().numpy(), theirs.detach().numpy(), atol=1e-5)
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 def test_the_update_compiles_once_whatever_the_batch_size_learning_rate_and_kl_stop(ppo):
     # batches of 900 real steps less the autoreset ones, so minibatches of varying and uneven sizes,
@@ -328,6 +330,7 @@ def test_the_update_compiles_once_whatever_the_batch_size_learning_rate_and_kl_s
     assert step.compiles == 1
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 def test_a_replaced_policy_loss_changes_what_a_run_learns(ppo, tmp_path, monkeypatch):
     # the run's default update (compiled, on the CPU) is the script's ppo_loss: a surrogate replaced in
@@ -347,6 +350,7 @@ def test_a_replaced_policy_loss_changes_what_a_run_learns(ppo, tmp_path, monkeyp
     assert torch.equal(run("plain-again"), plain)  # the same run again is the same run
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 def test_an_mlp_with_relu_trains_acts_and_saves_with_relu(ppo, tmp_path, monkeypatch, capsys):
     def relu_mlp(in_dim, out_dim, hidden_size):
@@ -384,6 +388,7 @@ def test_a_layer_without_a_numpy_forward_acts_in_torch_with_one_line(ppo, capsys
     np.testing.assert_allclose(logprobs, torch_logprobs.detach().numpy(), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 @pytest.mark.parametrize("first, then", [("--no-compile", "--compile"), ("--compile", "--no-compile")])
 def test_a_run_resumes_under_the_other_update(ppo, tmp_path, first, then):
@@ -833,6 +838,7 @@ def test_cartpole_bars_lie_below_every_measured_seed():
     assert_bars_below_every_measured_seed("ppo:cartpole", CARTPOLE_BEST_MEAN_BAR, CARTPOLE_FULL_EPISODES_BAR)
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 def test_cartpole_learns(ppo, tmp_path, learning_seed):
     summary = ppo.main(*ppo.cli(["cartpole", "--seed", str(learning_seed), "--total-timesteps", "100000",

@@ -237,6 +237,7 @@ def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo_continuous, tmp_pa
     assert_gone(descendants(os.getpid()))
 
 
+@pytest.mark.compiled
 @pytest.mark.slow
 @pytest.mark.parametrize("learn_std", [False, True], ids=["scheduled-std", "learned-std"])
 def test_the_compiled_update_is_the_eager_update(ppo_continuous, learn_std):
@@ -335,9 +336,10 @@ def test_the_env_gets_the_sampled_action_clipped_to_its_bounds(ppo_continuous, t
     # (its log-probability is of it) and the env is paid for the clipped action
     args = choice_args(ppo_continuous, tmp_path, "--action-std-init", "100", "--action-std-min", "100")
     agent = ppo_continuous.Agent(2, 1, 8, False, 100.0)
-    source = ppo_continuous.Serial(args, str(tmp_path), agent, np.random.SeedSequence(1), 2, 1)
-    rollout, _ = source.next_rollout()
-    source.close(False)
+    collector = ppo_continuous.Collector(args, str(tmp_path), ppo_continuous.NumpyPolicy(agent, np.random.SeedSequence(1)), 2)
+    rollout = ppo_continuous.Rollout.zeros(args.update_timesteps // args.num_envs, args.num_envs, 2, 1)
+    collector.collect(rollout, 0)
+    collector.close(False)
     assert np.abs(rollout.actions[rollout.real]).max() > 10
     assert rollout.raw_rewards[rollout.real].min() >= -0.5
 

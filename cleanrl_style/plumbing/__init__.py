@@ -10,6 +10,9 @@ cleanrl_utils. A reader who wants to know what is computed never needs to open i
 - checks: the checks of flags, environments, memory and the runs folder;
 - envs: the vector envs of --vector-mode, EnvPool's adapter among them;
 - evaluation: a trained or saved policy's evaluation episodes;
+- gradients: one optimizer step on a script's loss, eager or compiled from it (--compile);
+- numpy_nets: acting in numpy, derived from a torch network's layers and checked against it;
 - processes: --pipeline's second process and the memory it shares with the learner;
+- rollouts: where a PPO script's rollouts come from (its collector here, or --pipeline's), its checkpoint;
 - training: a run's set-up and teardown around a script's loop.
 """

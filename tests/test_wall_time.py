@@ -1,0 +1,22 @@
+"""benchmarks/wall_time.py on one tiny case against this very commit: it runs each variant to its end
+and writes its table. Its seconds are benchmark output, never test assertions."""
+
+import json
+
+import pytest
+
+import wall_time
+
+
+@pytest.mark.slow
+def test_a_tiny_case_runs_every_variant_and_writes_the_table(tmp_path):
+    output = str(tmp_path / "wall_time")
+    rows = wall_time.main(wall_time.Config(cases=["ddqn:cartpole --total-timesteps 200"], commit="HEAD",
+                                           output=output))
+    (row,) = rows
+    assert row["steps"] == 200 and row["compile_s"] > 0  # the default run compiled, and said so
+    assert all(row[f"{variant}_wall_s"] > 0 and row[f"{variant}_sps"] > 0 for variant in wall_time.VARIANTS)
+    assert row["eager_rounds"][0]["compile_s"] == 0  # --no-compile compiles nothing
+    with open(output + ".json") as f:
+        assert json.load(f) == rows
+    assert "| ddqn:cartpole --total-timesteps 200 | 200 |" in open(output + ".md").read()
