@@ -3,14 +3,17 @@ what a user waits for, the update's compile included.
 
     python benchmarks/wall_time.py                      # against 739a120, the numpy update (about 25 minutes)
     python benchmarks/wall_time.py --rounds 2 --cases ppo:lunarlander-fast
+    python benchmarks/wall_time.py --cold-compile         # each script's first compile, cold and warm cache
 
 Each case runs, in every round, as three subprocesses one after the other (one torch thread, seed 1,
 nothing else running): the other commit's scripts (taken out of git into a temporary folder and
 run with it first on the path), these scripts with their default compiled update, and these with
 `--no-compile`. The wall seconds run from the process's start to its exit (imports, env creation,
 compiling and evaluation-free training); the SPS is the run's own (completed.json). The compile
-seconds are those the run prints. The inductor cache (under /tmp/torchinductor_<user>) is warm
-from the first round on: run it twice for a cold first round's cost apart.
+seconds are those the run prints. The inductor cache (TORCHINDUCTOR_CACHE_DIR, by default
+/tmp/torchinductor_<user>) is warm from the first round on. `--cold-compile` measures instead what a
+first run on a fresh machine pays: each script's -fast preset for one update, its compile seconds
+with an empty cache folder of its own, then again with that folder warm (<output>_cold.md).
 
 Writes <output>.json and <output>.md.
 """
@@ -50,8 +53,14 @@ class Config:
     """the commit whose scripts run beside these"""
     rounds: int = 1
     """rounds of every case and variant, interleaved; the median counts"""
+    cold_compile: bool = False
+    """measure the first compile of each script with an empty inductor cache, then a warm one, instead"""
     output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "wall_time")
     """path prefix of the JSON and Markdown files"""
+
+
+COLD_CASES = ["ddqn:cartpole-fast --total-timesteps 2000", "ppo:lunarlander-fast --total-timesteps 2048",
+              "ppo_continuous:bipedalwalker-fast --total-timesteps 16384"]
 
 
 def export_package(commit: str, folder: str) -> str:
@@ -61,9 +70,9 @@ def export_package(commit: str, folder: str) -> str:
     return folder
 
 
-def run(package_root: str, script: str, flags: list[str], runs_dir: str) -> dict:
+def run(package_root: str, script: str, flags: list[str], runs_dir: str, **environment: str) -> dict:
     """One run to its end: its wall seconds, SPS, steps and the compile seconds it printed."""
-    env = {**os.environ, "PYTHONPATH": package_root, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": package_root, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **environment}
     os.makedirs(runs_dir, exist_ok=True)
     before = set(os.listdir(runs_dir))
     start = time.perf_counter()
@@ -80,7 +89,35 @@ def run(package_root: str, script: str, flags: list[str], runs_dir: str) -> dict
             "compile_s": sum(compiles)}
 
 
+def cold_compile(config: Config) -> list[dict]:
+    """Each case's compile seconds with an empty inductor cache of its own, then with it warm."""
+    folder, rows = tempfile.mkdtemp(prefix="cold-compile-"), []
+    for case in COLD_CASES:
+        target, *flags = case.split()
+        script, preset = target.split(":")
+        cache = os.path.join(folder, f"cache-{script}")
+        cold, warm = (run(ROOT, script, [preset, *flags], os.path.join(folder, "runs"), TORCHINDUCTOR_CACHE_DIR=cache)
+                      for _ in range(2))
+        rows.append({"case": case, "cold_compile_s": cold["compile_s"], "cold_wall_s": cold["wall_s"],
+                     "warm_compile_s": warm["compile_s"], "warm_wall_s": warm["wall_s"]})
+        print(rows[-1], flush=True)
+    with open(config.output + "_cold.json", "w") as f:
+        json.dump(rows, f, indent=1)
+    lines = [f"The first compile of each script on {os.cpu_count()} CPU cores, one torch thread, with an empty inductor "
+             "cache folder (TORCHINDUCTOR_CACHE_DIR), then the same run with it warm (benchmarks/wall_time.py "
+             "--cold-compile); seconds as the run prints them, and the whole process's wall seconds.", "",
+             "| case | cold: compile s | cold: wall s | warm: compile s | warm: wall s |", "|-|-|-|-|-|"]
+    lines += [f"| {r['case']} | {r['cold_compile_s']:.1f} | {r['cold_wall_s']:.1f} | {r['warm_compile_s']:.1f} | "
+              f"{r['warm_wall_s']:.1f} |" for r in rows]
+    with open(config.output + "_cold.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return rows
+
+
 def main(config: Config) -> list[dict]:
+    if config.cold_compile:
+        return cold_compile(config)
     folder = tempfile.mkdtemp(prefix="wall-time-")
     before_root = export_package(config.commit, os.path.join(folder, "before"))
     roots = {"before": before_root, "compiled": ROOT, "eager": ROOT}

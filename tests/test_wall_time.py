@@ -20,3 +20,12 @@ def test_a_tiny_case_runs_every_variant_and_writes_the_table(tmp_path):
     with open(output + ".json") as f:
         assert json.load(f) == rows
     assert "| ddqn:cartpole --total-timesteps 200 | 200 |" in open(output + ".md").read()
+
+
+@pytest.mark.slow
+def test_the_cold_compile_mode_compiles_in_a_cache_of_its_own_then_warm(tmp_path, monkeypatch):
+    monkeypatch.setattr(wall_time, "COLD_CASES", ["ddqn:cartpole --total-timesteps 200"])
+    output = str(tmp_path / "wall_time")
+    (row,) = wall_time.main(wall_time.Config(cold_compile=True, output=output))
+    assert row["cold_compile_s"] > 0 and row["warm_compile_s"] > 0  # both runs compiled and said so
+    assert "| ddqn:cartpole --total-timesteps 200 |" in open(output + "_cold.md").read()
