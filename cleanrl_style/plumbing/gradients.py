@@ -76,7 +76,7 @@ class GradientStep:
     def __init__(self, loss: Callable, network: nn.Module, optimizer: torch.optim.Optimizer,
                  max_grad_norm: float | None = None, compile: bool = False, dynamic_batch: bool = False,
                  name: str = "the update"):
-        self.loss, self.network, self.optimizer, self.max_grad_norm = loss, network, optimizer, max_grad_norm
+        self.loss, self.optimizer, self.max_grad_norm = loss, optimizer, max_grad_norm
         self.dynamic_batch, self.name, self.compiles = dynamic_batch, name, 0
         self.parameters = [p for p in network.parameters() if p.requires_grad]
         self.compiled = None

@@ -95,8 +95,8 @@ def acting_forward(network: nn.Module, in_dim: int, name: str, reference: nn.Mod
         print(f"acting with {name} in torch: {error}", file=sys.stderr)
         return TorchForward(reference or network)
     obs = (3.0 * np.random.default_rng(0).standard_normal((64, in_dim))).astype(np.float32)
-    expected = TorchForward(reference or network)(obs)
-    if expected.shape != forward(obs).shape or not np.allclose(forward(obs), expected, rtol=rtol, atol=atol):
+    expected, derived = TorchForward(reference or network)(obs), forward(obs)
+    if expected.shape != derived.shape or not np.allclose(derived, expected, rtol=rtol, atol=atol):
         print(f"acting with {name} in torch: its numpy forward disagrees with the torch module", file=sys.stderr)
         return TorchForward(reference or network)
     return forward
