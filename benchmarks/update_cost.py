@@ -62,8 +62,8 @@ class Config:
     """script:preset pairs to measure"""
     repeats: int = 0
     """updates timed per variant and round (0: enough for about half a second each)"""
-    rounds: int = 3
-    """interleaved rounds; the median of each variant's counts"""
+    rounds: int = 7
+    """interleaved rounds; the median of each variant's counts, and of each round's ratios"""
     numpy_commit: str = NUMPY_COMMIT
     """the commit whose numpy update is timed beside ('' for none)"""
     quick: bool = False
@@ -212,6 +212,9 @@ def measure(updates: dict, updates_per_run: int, repeats: int, rounds: int) -> d
     for variant, values in times.items():
         row[f"{variant}_ms"] = statistics.median(values)
         row[f"{variant}_rounds_ms"] = values
+    for other in ("eager", "numpy"):  # the ratio of each round, side by side in time: the machine's drift cancels
+        if "compiled" in times and other in times:
+            row[f"compiled_{other}_ratio"] = statistics.median(c / o for c, o in zip(times["compiled"], times[other]))
     if "compiled_ms" in row:
         row["compile_s"] = row["compiled_first_s"] - row["compiled_ms"] / 1000
         row["compile_run_gain_s"] = (row["eager_ms"] - row["compiled_ms"]) / 1000 * updates_per_run - row["compile_s"]
@@ -251,8 +254,8 @@ def write(rows: list[dict], output: str, numpy_commit: str) -> None:
     names = {"eager": "eager", "compiled": "compiled", "optimizer_in_graph": "optimizer in the graph",
              "numpy": f"numpy ({numpy_commit})"}
     lines = [f"Measured on {os.cpu_count()} CPU cores, torch {torch.__version__}, one torch thread; milliseconds "
-             "per update (PPO: all K epochs; DDQN: one gradient step), the median of interleaved rounds "
-             "(benchmarks/update_cost.py).", "",
+             "per update (PPO: all K epochs; DDQN: one gradient step), the median of interleaved rounds; the "
+             "ratios are the medians of each round's ratio (benchmarks/update_cost.py).", "",
              "| case | " + " | ".join(names[v] for v in present)
              + (" | compiled/eager | compiled/numpy | compile s | updates per run | run's gain from compiling, s |"
                 if "compiled" in present else " |"),
@@ -260,8 +263,8 @@ def write(rows: list[dict], output: str, numpy_commit: str) -> None:
     for row in rows:
         line = f"| {row['case']} | " + " | ".join(f"{row[f'{v}_ms']:.3f}" for v in present) + " |"
         if "compiled" in present:
-            versus_numpy = f"{row['compiled_ms'] / row['numpy_ms']:.2f}" if "numpy_ms" in row else "-"
-            line += (f" {row['compiled_ms'] / row['eager_ms']:.2f} | {versus_numpy} | {row['compile_s']:.1f} | "
+            versus_numpy = f"{row['compiled_numpy_ratio']:.2f}" if "numpy_ms" in row else "-"
+            line += (f" {row['compiled_eager_ratio']:.2f} | {versus_numpy} | {row['compile_s']:.1f} | "
                      f"{row['updates_per_run']} | {row['compile_run_gain_s']:.1f} |")
         lines.append(line)
     with open(output + ".md", "w") as f:

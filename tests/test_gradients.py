@@ -98,7 +98,7 @@ def test_a_compile_that_fails_goes_on_eager_with_one_line(monkeypatch, capsys):
     def failing(*arguments):
         raise RuntimeError("no C++ compiler found\nand more")
 
-    monkeypatch.setattr(gradients, "COMPILED", failing)
+    monkeypatch.setattr(gradients, "compiled_gradients", lambda: failing)
     network = nn.Linear(3, 1)
     step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=0.1), compile=True)
     before = network.weight.detach().clone()
@@ -106,3 +106,37 @@ def test_a_compile_that_fails_goes_on_eager_with_one_line(monkeypatch, capsys):
     assert capsys.readouterr().err == "cannot compile the update (RuntimeError: no C++ compiler found); training eager\n"
     assert step.compiled is None
     torch.testing.assert_close(network.weight, before - 0.2)  # the eager step was taken instead
+
+
+@pytest.mark.compiled
+@pytest.mark.slow
+def test_steps_of_networks_alike_in_shape_keep_their_own_graphs():
+    """Each step's graph guards only its tensors: a second network of the same shapes but another
+    activation, and the same network under another clip, must get graphs of their own, not the first's."""
+    x, y = torch.randn(32, 3), torch.randn(32, 1)
+
+    def trained(activation, compile, max_grad_norm=0.5):
+        torch.manual_seed(1)
+        network = nn.Sequential(nn.Linear(3, 8), activation(), nn.Linear(8, 1))
+        step = GradientStep(lambda x, y: (((network(x) - y) ** 2).mean(), {}), network,
+                            torch.optim.SGD(network.parameters(), lr=0.1), max_grad_norm, compile=compile)
+        for _ in range(3):
+            step(x, y)
+        assert step.compiles == int(compile)
+        return torch.cat([p.detach().flatten() for p in network.parameters()])
+
+    for activation, max_grad_norm in ((nn.Tanh, 0.5), (nn.ReLU, 0.5), (nn.ReLU, 0.05)):
+        torch.testing.assert_close(trained(activation, True, max_grad_norm), trained(activation, False, max_grad_norm),
+                                   atol=1e-6, rtol=1e-5)
+    assert not torch.allclose(trained(nn.Tanh, True), trained(nn.ReLU, True), atol=1e-3)
+
+
+@pytest.mark.compiled
+def test_the_compiled_tanh_is_torch_tanh_within_float_rounding():
+    """The CPU graphs compute tanh as 2 / (1 + exp(-2x)) - 1 (gradients.CPU_OPTIONS): within 2e-7 of
+    torch.tanh everywhere, exactly +/-1 far out, and no NaN where exp overflows."""
+    x = torch.cat([torch.linspace(-12, 12, 200_001), torch.tensor([-1e4, -100.0, 100.0, 1e4])])
+    compiled = torch.compile(torch.tanh, backend=gradients.count_and_compile)(x)
+    assert torch.isfinite(compiled).all()
+    assert (compiled - torch.tanh(x)).abs().max().item() < 2e-7
+    assert compiled[-4:].tolist() == [-1.0, -1.0, 1.0, 1.0]

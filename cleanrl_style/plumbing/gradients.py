@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import sys
 import time
+import types
 from typing import Callable
 
 import torch
@@ -43,11 +44,18 @@ GRAPHS = [0]  # the graphs compiled in this process
 torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
 
 
+# On the CPU, where the scripts' small networks leave each step's time to overheads and to tanh: a C++
+# wrapper calls the kernels (not generated Python), and tanh is 2 / (1 + exp(-2x)) - 1, within about 1e-7 of
+# torch.tanh (test_gradients.py) and about twice as fast here (benchmarks/results/update_cost.md)
+CPU_OPTIONS = {"cpp_wrapper": True, "cpp.use_decompose_tanh": True}
+
+
 def count_and_compile(graph, example_inputs):
     from torch._inductor.compile_fx import compile_fx
 
     GRAPHS[0] += 1
-    return compile_fx(graph, example_inputs)
+    on_cpu = all(x.device.type == "cpu" for x in example_inputs if isinstance(x, torch.Tensor))
+    return compile_fx(graph, example_inputs, config_patches=CPU_OPTIONS if on_cpu else None)
 
 
 def loss_gradients(holder: _Loss, params: dict[str, torch.Tensor], batch: tuple[torch.Tensor, ...],
@@ -58,12 +66,25 @@ def loss_gradients(holder: _Loss, params: dict[str, torch.Tensor], batch: tuple[
     grads, stats = grad(lambda p: functional_call(holder, p, batch), has_aux=True)(params)
     grads = list(grads.values())
     if max_grad_norm is not None:
-        scale = torch.clamp(max_grad_norm / (nn.utils.get_total_norm(grads) + 1e-6), max=1.0)
+        scale = torch.clamp(max_grad_norm / (nn.utils.get_total_norm(grads, foreach=False) + 1e-6), max=1.0)
         grads = [g * scale for g in grads]
     return grads, stats
 
 
-COMPILED = torch.compile(loss_gradients, backend=count_and_compile)
+def traced_once(guards) -> list[bool]:
+    """The guards a step's graph checks on each call: all but those on the loss's modules and on globals.
+    A step's graph is traced from its loss, its network and the script's constants and functions, which
+    stay what they were for the whole run; checking them on every call costs a fifth of a small step.
+    The guards on the tensors it is given (shapes, dtypes) and on their sizes stay."""
+    return [not (guard.is_global or guard.orig_guard.source.is_unspecialized_nn_module()) for guard in guards]
+
+
+def compiled_gradients() -> Callable:
+    """`loss_gradients` compiled for one step alone: a copy with its own code object, on which torch.compile
+    keeps the graphs it makes, so no other step's graph (another network, other constants) is reused."""
+    code = loss_gradients.__code__.replace()
+    own = types.FunctionType(code, loss_gradients.__globals__, loss_gradients.__name__)
+    return torch.compile(own, backend=count_and_compile, options={"guard_filter_fn": traced_once})
 
 
 class GradientStep:
@@ -83,7 +104,7 @@ class GradientStep:
         if compile:
             self.holder = _Loss(network, loss)
             self.named = {name: p for name, p in self.holder.named_parameters() if p.requires_grad}
-            self.compiled = COMPILED
+            self.compiled = compiled_gradients()
         self.compile_seconds: float | None = None
 
     def __call__(self, *batch: torch.Tensor) -> dict[str, torch.Tensor]:
