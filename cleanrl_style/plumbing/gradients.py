@@ -11,6 +11,12 @@ the graph changes its learning rate, or is swapped for another, without a recomp
 Nothing of the maths is written twice: edit the loss, the network or the optimizer in the script
 and both paths follow.
 
+Each step compiles a graph of its own, traced once from its loss and network, and checks on each call
+only the tensors it is given (their shapes and sizes), not the modules and functions it was traced
+from: a run does not change its network's layers or its constants between two steps. On the CPU the
+graph's kernels are called from C++ and tanh is computed from exp (CPU_OPTIONS), the two overheads
+that dominate the scripts' small networks.
+
 Where compiling fails (no C++ compiler, a layer or an op torch.compile cannot trace), the step
 says so in one line and goes on eager. The first compiled step prints how long compiling took.
 """
