@@ -23,6 +23,7 @@ says so in one line and goes on eager. The first compiled step prints how long c
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 import types
@@ -56,12 +57,12 @@ torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit,
 CPU_OPTIONS = {"cpp_wrapper": True, "cpp.use_decompose_tanh": True}
 
 
-def count_and_compile(graph, example_inputs):
+def count_and_compile(graph, example_inputs, cpu_options: dict | None = CPU_OPTIONS):
     from torch._inductor.compile_fx import compile_fx
 
     GRAPHS[0] += 1
     on_cpu = all(x.device.type == "cpu" for x in example_inputs if isinstance(x, torch.Tensor))
-    return compile_fx(graph, example_inputs, config_patches=CPU_OPTIONS if on_cpu else None)
+    return compile_fx(graph, example_inputs, config_patches=cpu_options if on_cpu else None)
 
 
 def loss_gradients(holder: _Loss, params: dict[str, torch.Tensor], batch: tuple[torch.Tensor, ...],
@@ -85,12 +86,14 @@ def traced_once(guards) -> list[bool]:
     return [not (guard.is_global or guard.orig_guard.source.is_unspecialized_nn_module()) for guard in guards]
 
 
-def compiled_gradients() -> Callable:
+def compiled_gradients(cpu_options: dict | None = CPU_OPTIONS, guards: Callable | None = traced_once) -> Callable:
     """`loss_gradients` compiled for one step alone: a copy with its own code object, on which torch.compile
-    keeps the graphs it makes, so no other step's graph (another network, other constants) is reused."""
+    keeps the graphs it makes, so no other step's graph (another network, other constants) is reused.
+    (`cpu_options=None, guards=None`: inductor's defaults, which benchmarks/update_cost.py times beside.)"""
     code = loss_gradients.__code__.replace()
     own = types.FunctionType(code, loss_gradients.__globals__, loss_gradients.__name__)
-    return torch.compile(own, backend=count_and_compile, options={"guard_filter_fn": traced_once})
+    backend = functools.partial(count_and_compile, cpu_options=cpu_options)
+    return torch.compile(own, backend=backend, options={"guard_filter_fn": guards} if guards else None)
 
 
 class GradientStep:
