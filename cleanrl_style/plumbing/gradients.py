@@ -52,8 +52,8 @@ torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit,
 
 
 # On the CPU, where the scripts' small networks leave each step's time to overheads and to tanh: a C++
-# wrapper calls the kernels (not generated Python), and tanh is 2 / (1 + exp(-2x)) - 1, within about 1e-7 of
-# torch.tanh (test_gradients.py) and about twice as fast here (benchmarks/results/update_cost.md)
+# wrapper calls the kernels (not generated Python), and tanh is 2 / (1 + exp(-2x)) - 1, within 2e-7 of
+# torch.tanh (test_gradients.py); update_cost.py times the step with and without them
 CPU_OPTIONS = {"cpp_wrapper": True, "cpp.use_decompose_tanh": True}
 
 
@@ -81,7 +81,7 @@ def loss_gradients(holder: _Loss, params: dict[str, torch.Tensor], batch: tuple[
 def traced_once(guards) -> list[bool]:
     """The guards a step's graph checks on each call: all but those on the loss's modules and on globals.
     A step's graph is traced from its loss, its network and the script's constants and functions, which
-    stay what they were for the whole run; checking them on every call costs a fifth of a small step.
+    stay what they were for the whole run, so they are not checked again on every call.
     The guards on the tensors it is given (shapes, dtypes) and on their sizes stay."""
     return [not (guard.is_global or guard.orig_guard.source.is_unspecialized_nn_module()) for guard in guards]
 
