@@ -2,6 +2,8 @@
 hand-built cases; the compiled step against the eager one; the count of compiles; the fall-back to
 eager where compiling fails."""
 
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -81,13 +83,17 @@ def test_compiled_adam_steps_are_the_eager_ones_and_compile_once_over_batch_size
 
 @pytest.mark.compiled
 @pytest.mark.slow
-def test_the_first_compiled_step_prints_its_compile_time_once(capsys):
+def test_the_first_compiled_step_prints_its_compile_time_once(monkeypatch, capsys):
+    probes = []  # the compiler's probes run beside the first step alone, in a thread joined before it returns
+    monkeypatch.setattr(gradients, "probe_compiler", lambda: probes.append(threading.current_thread().name))
     torch.manual_seed(0)
     network = nn.Linear(7, 3)  # a shape no other test compiles
     step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=0.1), compile=True,
                         name="the update")
     for _ in range(3):
         step(torch.ones(2, 7))
+        assert probes == ["probe-compiler"]
+        assert "probe-compiler" not in [thread.name for thread in threading.enumerate()]
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and err.startswith("compiling the update: ") and err.endswith(" s\n")
     assert step.compile_seconds == pytest.approx(float(err.split(": ")[1][:-3]), abs=0.05)

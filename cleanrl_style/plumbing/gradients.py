@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import sys
+import threading
 import time
 import types
 from typing import Callable
@@ -53,8 +54,10 @@ torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit,
 
 # On the CPU, where the scripts' small networks leave each step's time to overheads and to tanh: a C++
 # wrapper calls the kernels (not generated Python), and tanh is 2 / (1 + exp(-2x)) - 1, within 2e-7 of
-# torch.tanh (test_gradients.py); update_cost.py times the step with and without them
-CPU_OPTIONS = {"cpp_wrapper": True, "cpp.use_decompose_tanh": True}
+# torch.tanh (test_gradients.py); update_cost.py times the step with and without them. Inductor's
+# precompiled headers only speed up building a wrapper that is not in the cache, and cost every process
+# a preprocessor run over torch's headers to validate them, cached or not (wall_time.py --cold-compile)
+CPU_OPTIONS = {"cpp_wrapper": True, "cpp.use_decompose_tanh": True, "cpp_cache_precompile_headers": False}
 
 
 def count_and_compile(graph, example_inputs, cpu_options: dict | None = CPU_OPTIONS):
@@ -63,6 +66,21 @@ def count_and_compile(graph, example_inputs, cpu_options: dict | None = CPU_OPTI
     GRAPHS[0] += 1
     on_cpu = all(x.device.type == "cpu" for x in example_inputs if isinstance(x, torch.Tensor))
     return compile_fx(graph, example_inputs, config_patches=cpu_options if on_cpu else None)
+
+
+def probe_compiler() -> None:
+    """What inductor finds out once per process before it loads a compiled CPU graph, even from its cache:
+    the vector instructions the C++ compiler can build and load (a compile and a child process each) and
+    the hash of torch's sources. Run in a thread beside the first trace, they wait on other processes and
+    on files while the trace holds the interpreter; whatever fails here is found again, and reported, by
+    the compile itself."""
+    try:
+        from torch._inductor import codecache, cpu_vec_isa
+
+        cpu_vec_isa.pick_vec_isa()
+        codecache.torch_key()
+    except Exception:  # noqa: BLE001 - a probe only: the compile that follows does the same and says why
+        pass
 
 
 def loss_gradients(holder: _Loss, params: dict[str, torch.Tensor], batch: tuple[torch.Tensor, ...],
@@ -131,6 +149,11 @@ class GradientStep:
                     torch._dynamo.maybe_mark_dynamic(x, 0)
         first = self.compile_seconds is None
         start = time.perf_counter()
+        probe = None
+        if first and all(x.device.type == "cpu" for x in batch):
+            # started here, not earlier, and joined below: no process is forked while it runs
+            probe = threading.Thread(target=probe_compiler, name="probe-compiler", daemon=True)
+            probe.start()
         try:
             with torch.no_grad():  # the graph computes its gradient itself: no autograd around it
                 before = GRAPHS[0]
@@ -143,6 +166,9 @@ class GradientStep:
             print(f"cannot compile {self.name} ({type(error).__name__}: {reason[:200]}); training eager", file=sys.stderr)
             self.compiled = None
             return self(*batch)
+        finally:
+            if probe is not None:
+                probe.join()
         if first:
             self.compile_seconds = time.perf_counter() - start
             if self.compiles:  # none where this process compiled the same graph before
