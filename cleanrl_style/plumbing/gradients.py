@@ -56,7 +56,7 @@ torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit,
 # wrapper calls the kernels (not generated Python), and tanh is 2 / (1 + exp(-2x)) - 1, within 2e-7 of
 # torch.tanh (test_gradients.py); update_cost.py times the step with and without them. Inductor's
 # precompiled headers only speed up building a wrapper that is not in the cache, and cost every process
-# a preprocessor run over torch's headers to validate them, cached or not (wall_time.py --cold-compile)
+# a preprocessor run over torch's headers to validate them, cached or not; no graph changes without them
 CPU_OPTIONS = {"cpp_wrapper": True, "cpp.use_decompose_tanh": True, "cpp_cache_precompile_headers": False}
 
 
