@@ -63,8 +63,8 @@ class Args(RunFlags):
     """the Gymnasium environment id (discrete actions)"""
     num_envs: int = 1
     """parallel environments (the report used 1)"""
-    vector_mode: Literal["sync", "async", "native", "envpool"] = "sync"
-    """SyncVectorEnv (one process), AsyncVectorEnv (a process per env), gymnasium's numpy-vectorised env (CartPole), or EnvPool"""
+    vector_mode: Literal["sync", "async", "split", "native", "envpool"] = "sync"
+    """SyncVectorEnv, AsyncVectorEnv (a process per env), split (half in a second process, lockstep), native (CartPole), EnvPool"""
     pipeline: bool = False
     """step the envs in an actor process beside the learner, at the preset's replay ratio (beyond the report)"""
     total_episodes: int = 500

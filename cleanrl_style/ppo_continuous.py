@@ -68,8 +68,8 @@ class Args(RunFlags):
     """environment steps to train for"""
     num_envs: int = 1
     """parallel environments (the report used 1)"""
-    vector_mode: Literal["sync", "async", "native", "envpool"] = "sync"
-    """SyncVectorEnv (one process), AsyncVectorEnv (a process per env), gymnasium's numpy-vectorised env (CartPole), or EnvPool"""
+    vector_mode: Literal["sync", "async", "split", "native", "envpool"] = "sync"
+    """SyncVectorEnv, AsyncVectorEnv (a process per env), split (half in a second process, lockstep), native (CartPole), EnvPool"""
     pipeline: bool = False
     """collect the next rollout in a second process while the learner updates, one update behind (beyond the report)"""
     max_episode_steps: int = 1500

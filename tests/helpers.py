@@ -583,6 +583,16 @@ def assert_seed_determines_run(script, make_args, model_key: str) -> None:
     assert first["episode_returns"] != other["episode_returns"]
 
 
+def assert_split_runs_as_sync(script, make_args, model_key: str) -> None:
+    """--vector-mode split (half the envs in a helper process) gives the run of --vector-mode sync, bit
+    for bit: the same returns and weights; the helper is gone at the end."""
+    sync, split = (script.main(make_args(mode)) for mode in ("sync", "split"))
+    assert sync["episode_returns"] == split["episode_returns"] and len(sync["episode_returns"]) >= 2
+    for a, b in zip(sync["objects"][model_key].parameters(), split["objects"][model_key].parameters()):
+        assert torch.equal(a, b)
+    assert_gone(descendants(os.getpid()))
+
+
 def assert_pipeline_hands_over_serial_rollouts(script, args, agent, obs_dim: int, *action_dims) -> None:
     """With the weights held fixed, --pipeline's collector process hands over the rollouts that
     the serial collection fills, field by field (wall clocks aside), with the same collector state

@@ -103,7 +103,7 @@ def test_the_vector_mode_must_fit_the_env_and_the_flags(monkeypatch):
     assert refusal(checks.check_vector_mode, vector_mode="native", env_id="LunarLander-v3").startswith(
         "gymnasium has no native vector env for 'LunarLander-v3'")
     assert refusal(checks.check_vector_mode, vector_mode="native", capture_video=True) == \
-        "--capture-video needs --vector-mode sync or async, not native"
+        "--capture-video needs --vector-mode sync, async or split, not native"
     assert refusal(checks.check_vector_mode, vector_mode="envpool", env_id=COUNTING_ENV_ID) == \
         f"EnvPool has no '{COUNTING_ENV_ID}'; use --vector-mode sync or async"
     checks.check_vector_mode(Args(vector_mode="native"))

@@ -25,7 +25,7 @@ from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_
                      assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run, assert_a_raising_env_stops_the_run,
                      assert_bars_below_every_measured_seed, assert_cartpole_learned, assert_cli_error, assert_gone,
                      assert_marked_completed, assert_presets_are_valid, assert_resume_goes_on_as_the_uninterrupted_run,
-                     assert_seed_determines_run, assert_time_shares, cli_args, descendants, interrupt_run, read_events,
+                     assert_seed_determines_run, assert_split_runs_as_sync, assert_time_shares, cli_args, descendants, interrupt_run, read_events,
                      run_from_shell, scalar_tags, shared_memory_entries, text_tags)
 
 TAGS = {
@@ -426,7 +426,7 @@ def test_help_lists_every_preset_with_its_description(ddqn, capsys):
 BAD_INPUTS = [
     (["no-such-preset"], "unknown preset 'no-such-preset'"),
     (["lunarlander", "--vector-mode", "native"], "gymnasium has no native vector env for 'LunarLander-v3'"),
-    (["--vector-mode", "native", "--capture-video"], "--capture-video needs --vector-mode sync or async"),
+    (["--vector-mode", "native", "--capture-video"], "--capture-video needs --vector-mode sync, async or split"),
     (["--env-id", COUNTING_ENV_ID, "--vector-mode", "envpool"], f"EnvPool has no '{COUNTING_ENV_ID}'"),
     (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
     (["--env-id", "Pendulum-v1"], "discrete action space"),
@@ -500,6 +500,11 @@ def test_hyperparameter_table_has_a_row_per_field(ddqn, tmp_path):
 @pytest.mark.slow
 def test_same_seed_same_returns(ddqn, tmp_path):
     assert_seed_determines_run(ddqn, lambda seed: short_args(ddqn, tmp_path, "--seed", seed), "q_network")
+
+
+def test_split_envs_give_the_run_of_sync_envs(ddqn, tmp_path):
+    assert_split_runs_as_sync(ddqn, lambda mode: short_args(ddqn, tmp_path, "--num-envs", "4", "--vector-mode", mode),
+                              "q_network")
 
 
 def test_saved_model_loads_and_evaluates(ddqn, tmp_path):

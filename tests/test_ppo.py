@@ -28,7 +28,7 @@ from helpers import (CHOICE_ENV_ID, COMMON_BAD_INPUTS, COUNTING_ENV_ID, FAILING_
                      assert_a_terminated_run_resumes_where_it_stopped, assert_bars_below_every_measured_seed,
                      assert_resume_goes_on_as_the_uninterrupted_run,
                      assert_cartpole_learned, assert_cli_error, assert_gone, assert_marked_completed,
-                     assert_pipeline_hands_over_serial_rollouts, assert_presets_are_valid, assert_seed_determines_run,
+                     assert_pipeline_hands_over_serial_rollouts, assert_presets_are_valid, assert_seed_determines_run, assert_split_runs_as_sync,
                      assert_time_shares, cli_args, descendants, file_size_limit, hand_built_rollout, interrupt_run,
                      read_events, scalar_tags,
                      shared_memory_entries, text_tags)
@@ -500,6 +500,11 @@ def short_args(ppo, tmp_path, *flags):
                     *flags])
 
 
+def test_split_envs_give_the_run_of_sync_envs(ppo, tmp_path):
+    assert_split_runs_as_sync(ppo, lambda mode: short_args(ppo, tmp_path, "--num-envs", "4", "--vector-mode", mode,
+                                                            "--pipeline", "--norm-obs", "--norm-reward"), "agent")
+
+
 @pytest.mark.parametrize("vector_mode", ["sync", "async", "native", "envpool"])
 def test_short_run_writes_every_tag(ppo, tmp_path, vector_mode):
     summary = ppo.main(short_args(ppo, tmp_path, "--num-envs", "2", "--vector-mode", vector_mode))
@@ -755,10 +760,11 @@ def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigterm_to_every_process_of_a_pipelined_run_stops_it_the_same_way(tmp_path):
-    # as Slurm and systemd send it: the learner, its collector and their two env processes
+@pytest.mark.parametrize("vector_mode", ["async", "split"])
+def test_sigterm_to_every_process_of_a_pipelined_run_stops_it_the_same_way(tmp_path, vector_mode):
+    # as Slurm and systemd send it: the learner, its collector and their env processes (two async, one split helper)
     assert_a_terminated_run_resumes_where_it_stopped(
-        "ppo", ["cartpole", "--num-envs", "2", "--vector-mode", "async", "--pipeline"], tmp_path, 3000, group=True)
+        "ppo", ["cartpole", "--num-envs", "2", "--vector-mode", vector_mode, "--pipeline"], tmp_path, 3000, group=True)
 
 
 def test_a_run_folder_that_can_no_longer_be_written_stops_the_run_in_one_line(ppo, tmp_path, monkeypatch, capsys):

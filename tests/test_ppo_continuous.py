@@ -21,7 +21,7 @@ from helpers import (COMMON_BAD_INPUTS, CONTINUOUS_CHOICE_ENV_ID, FAILING_CONTIN
                      assert_a_killed_run_resumes, assert_a_killed_worker_stops_the_run, assert_a_raising_env_stops_the_run,
                      assert_a_terminated_run_resumes_where_it_stopped, shared_memory_entries,
                      assert_resume_goes_on_as_the_uninterrupted_run, assert_cli_error, assert_gone, assert_marked_completed, assert_pipeline_hands_over_serial_rollouts,
-                     assert_presets_are_valid, assert_seed_determines_run, assert_time_shares, descendants,
+                     assert_presets_are_valid, assert_seed_determines_run, assert_split_runs_as_sync, assert_time_shares, descendants,
                      cli_args, hand_built_rollout, interrupt_run, read_events, scalar_tags, text_tags)
 
 TAGS = {
@@ -218,6 +218,12 @@ def test_same_seed_same_returns(ppo_continuous, tmp_path):
     assert_seed_determines_run(ppo_continuous, lambda seed: pendulum_args(ppo_continuous, tmp_path, "--seed", seed), "agent")
 
 
+@pytest.mark.parametrize("pipeline", ["--no-pipeline", "--pipeline"])
+def test_split_envs_give_the_run_of_sync_envs(ppo_continuous, tmp_path, pipeline):
+    assert_split_runs_as_sync(ppo_continuous, lambda mode: pendulum_args(ppo_continuous, tmp_path, "--num-envs", "2",
+                                                                         "--vector-mode", mode, pipeline), "agent")
+
+
 def test_pipeline_hands_over_the_serial_rollouts(ppo_continuous, tmp_path):
     # the std steps down every 100 steps, inside each rollout, and episodes end inside them: both modes alike
     args = dataclasses.replace(pendulum_args(ppo_continuous, tmp_path, "--num-envs", "2", "--norm-obs", "--norm-reward",
@@ -288,9 +294,9 @@ def choice_args(ppo_continuous, runs_dir, *flags):
         *flags])
 
 
-@pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
-def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo_continuous, tmp_path, pipeline):
-    extra = ["--pipeline" if pipeline else "--no-pipeline"]
+@pytest.mark.parametrize("extra", [["--no-pipeline"], ["--pipeline"], ["--pipeline", "--vector-mode", "split"]],
+                         ids=["serial", "pipelined", "pipelined-split"])
+def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo_continuous, tmp_path, extra):
     assert_resume_goes_on_as_the_uninterrupted_run(
         ppo_continuous, lambda runs_dir, *flags: choice_args(ppo_continuous, runs_dir, *extra, *flags), tmp_path, 60, 30,
         "agent", exact=True)
@@ -427,3 +433,10 @@ def test_a_killed_learner_takes_its_collector_with_it(tmp_path):
     assert_a_killed_learner_takes_its_workers("ppo_continuous", ["--env-id", "Pendulum-v1", "--update-timesteps", "400",
                                                                  "--num-envs", "2", "--vector-mode", "async"],
                                               tmp_path, workers=3)
+
+
+@pytest.mark.slow
+def test_a_killed_learner_takes_its_collector_and_env_helper_with_it(tmp_path):
+    assert_a_killed_learner_takes_its_workers("ppo_continuous", ["--env-id", "Pendulum-v1", "--update-timesteps", "400",
+                                                                 "--num-envs", "2", "--vector-mode", "split"],
+                                              tmp_path, workers=2)

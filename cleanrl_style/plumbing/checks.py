@@ -120,10 +120,10 @@ def check_env(env_id: str, action_space_type: type, needs: str) -> tuple[gym.Spa
 def check_vector_mode(args) -> None:
     """Raise ValueError where the vector mode cannot run this env or these flags."""
     if args.vector_mode in ("native", "envpool") and args.capture_video:
-        raise ValueError(f"--capture-video needs --vector-mode sync or async, not {args.vector_mode}")
+        raise ValueError(f"--capture-video needs --vector-mode sync, async or split, not {args.vector_mode}")
     if args.vector_mode == "native" and gym.spec(args.env_id).vector_entry_point is None:
         raise ValueError(f"gymnasium has no native vector env for '{args.env_id}' (CartPole-v1 has one); "
-                         "use --vector-mode sync, async or envpool")
+                         "use --vector-mode sync, async, split or envpool")
     if args.vector_mode == "envpool":
         try:
             import envpool

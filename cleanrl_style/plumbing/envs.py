@@ -5,6 +5,10 @@ after an episode ends only resets that env."""
 
 from __future__ import annotations
 
+import os
+import select
+import time
+
 import gymnasium as gym
 import numpy as np
 
@@ -20,6 +24,8 @@ def make_vector_env(args, make_env, run_dir: str) -> gym.vector.VectorEnv:
     thunks = [make_env(args.env_id, i, args.max_episode_steps, args.capture_video, run_dir) for i in range(args.num_envs)]
     if args.vector_mode == "async":
         return gym.vector.AsyncVectorEnv(thunks)
+    if args.vector_mode == "split" and args.num_envs > 1:
+        return SplitVectorEnv(thunks)
     return gym.vector.SyncVectorEnv(thunks)
 
 
@@ -61,7 +67,7 @@ def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
             for process in getattr(envs.unwrapped, "processes", []):
                 if process.is_alive():
                     process.kill()
-        envs.close(terminate=interrupted) if vector_mode == "async" else envs.close()
+        envs.close(terminate=interrupted) if vector_mode in ("async", "split") else envs.close()
     except Exception:  # workers that died with the interrupt cannot be closed politely
         pass
 
@@ -85,3 +91,130 @@ class StandInAutoreset:
 
     def __getattr__(self, name: str):
         return getattr(self.envs, name)
+
+
+class SplitVectorEnv:
+    """--vector-mode split: the envs of a SyncVectorEnv in two halves, the first stepped in the process
+    that calls `step`, the second at the same time in a helper process forked here, the two in lockstep
+    each vector step. Env i is env i and is seeded as SyncVectorEnv seeds it, so every return is that of
+    SyncVectorEnv over the same thunks, bit for bit, and the rollout, its statistics and the acting
+    stream are unchanged. The halves meet through shared memory and a counter each: a pipe's wake-up
+    per step costs about what stepping four LunarLanders does (docs/performance.md), so each side first
+    spins, yielding its core to any other process (the learner) on every turn, and only then sleeps.
+    The helper is a plumbing.processes.Worker: it dies with its parent, leaves Ctrl-C and SIGTERM to it,
+    and an env that raises in it stops the run with one line."""
+
+    SPIN_SECONDS = 0.0005  # a wait spins (yielding) this long before it sleeps on its eventfd
+
+    def __init__(self, thunks: list, split: int | None = None):
+        from cleanrl_style.plumbing.processes import Worker, shared_zeros
+
+        self.num_envs = len(thunks)
+        self.split = split if split is not None else self.num_envs // 2
+        self.local = gym.vector.SyncVectorEnv(thunks[:self.split])
+        self.single_observation_space = self.local.single_observation_space
+        self.single_action_space = self.local.single_action_space
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        remote = self.num_envs - self.split
+        self.actions = shared_zeros((remote,) + self.single_action_space.shape, self.single_action_space.dtype)
+        self.obs = shared_zeros((remote,) + self.single_observation_space.shape, self.single_observation_space.dtype)
+        self.rewards = shared_zeros(remote, np.float64)
+        self.ends = shared_zeros((2, remote), np.bool_)  # terminations, truncations
+        self.counters = shared_zeros(4, np.int64)  # asked, answered, command (STEP, RESET, CLOSE), reset seed
+        self.sleeping = shared_zeros(2, np.int64)  # the caller, the helper: asleep on its eventfd
+        self.wakers = [os.eventfd(0, os.EFD_NONBLOCK) for _ in range(2)]
+        self.closed = False
+        self.helper = Worker("env helper", serve_half, self, thunks[self.split:])
+
+    STEP, RESET, CLOSE = 1, 2, 3
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
+        self.counters[3] = -1 if seed is None else seed + self.split  # SyncVectorEnv seeds env i with seed + i
+        self._ask(self.RESET)
+        obs = self.local.reset(seed=seed)[0]
+        self._wait()
+        return np.concatenate([obs, self.obs]), {}
+
+    def step(self, actions: np.ndarray):
+        self.actions[:] = actions[self.split:]
+        self._ask(self.STEP)
+        obs, rewards, terminations, truncations, _ = self.local.step(actions[:self.split])
+        self._wait()
+        return (np.concatenate([obs, self.obs]), np.concatenate([rewards, self.rewards]),
+                np.concatenate([terminations, self.ends[0]]), np.concatenate([truncations, self.ends[1]]), {})
+
+    def close(self, terminate: bool = False) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        if self.helper.process.is_alive():
+            self._ask(self.CLOSE)
+        self.helper.close(timeout=5)
+        self.local.close()
+        for fd in self.wakers:
+            os.close(fd)
+
+    def _ask(self, command: int) -> None:
+        self.counters[2] = command
+        self.counters[0] += 1
+        self._wake(1)
+
+    def _wait(self) -> None:
+        if not self._await(1, int(self.counters[0]), 0, self.helper.process.is_alive):
+            self.closed = True
+            self.local.close()
+            raise self.helper.died()
+
+    def _await(self, index: int, value: int, me: int, alive, differs: bool = False) -> bool:
+        """Until counters[index] == value (or, `differs`, until it no longer is): spin, then sleep on this
+        side's eventfd with a 1 ms timeout, which bounds the cost of a wake-up missed in the race between
+        the flag and the counter. False once the other side is found gone."""
+        done = (lambda: self.counters[index] != value) if differs else (lambda: self.counters[index] == value)
+        deadline = time.perf_counter() + self.SPIN_SECONDS
+        while time.perf_counter() < deadline:
+            if done():
+                return True
+            os.sched_yield()
+        turns = 0
+        while not done():
+            self.sleeping[me] = 1
+            if not done():
+                select.select([self.wakers[me]], [], [], 0.001)
+                try:
+                    os.eventfd_read(self.wakers[me])
+                except BlockingIOError:
+                    pass
+            self.sleeping[me] = 0
+            turns += 1
+            if turns % 256 == 0 and not alive():
+                return False
+        return True
+
+    def _wake(self, other: int) -> None:
+        if self.sleeping[other]:
+            os.eventfd_write(self.wakers[other], 1)
+
+
+def serve_half(connection, control, split: SplitVectorEnv, thunks: list) -> None:
+    """The helper process of a SplitVectorEnv: step its half whenever the caller asks, until it asks to
+    close or is gone (the kernel also kills it then)."""
+    envs = gym.vector.SyncVectorEnv(thunks)
+    parent, answered = os.getppid(), 0
+    try:
+        while split._await(0, answered, 1, lambda: os.getppid() == parent, differs=True):
+            command = int(split.counters[2])
+            if command == split.CLOSE:
+                return
+            if command == split.RESET:
+                seed = int(split.counters[3])
+                split.obs[:] = envs.reset(seed=None if seed < 0 else seed)[0]
+            else:
+                obs, rewards, terminations, truncations, _ = envs.step(split.actions)
+                split.obs[:], split.rewards[:] = obs, rewards
+                split.ends[0], split.ends[1] = terminations, truncations
+            answered += 1
+            split.counters[1] = answered
+            split._wake(0)
+    finally:
+        envs.close()
