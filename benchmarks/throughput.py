@@ -60,7 +60,7 @@ class Config:
     """script:preset pairs to measure"""
     num_envs: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16])
     """vector env sizes; sizes that do not divide a PPO preset's update are skipped"""
-    vector_modes: list[Literal["sync", "async", "native", "envpool"]] = field(
+    vector_modes: list[Literal["sync", "async", "split", "native", "envpool"]] = field(
         default_factory=lambda: ["sync", "async", "native", "envpool"])
     """vector modes; a mode the env does not have (native: CartPole only) is skipped"""
     min_steps: int = 30_000
