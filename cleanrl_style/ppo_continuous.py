@@ -139,9 +139,9 @@ PRESETS: dict[str, Preset] = named("ppo", {
         "actor lr 3e-3, above the critic's 1e-3: not beneficial (the critic should learn faster)",
         Args(actor_learning_rate=3e-3)),
     "bipedalwalker-fast": Preset(
-        "beyond the report: 8 envs on both cores, GAE, minibatches, a learned std from 0.6, normalised observations and rewards",
-        Args(num_envs=8, vector_mode="split", max_episode_steps=1600, update_timesteps=16384, update_epochs=10, num_minibatches=32,
-             actor_learning_rate=3e-4, critic_learning_rate=3e-4, gae_lambda=0.95, norm_adv=True,
+        "beyond the report: 8 envs on both cores, GAE, minibatches, a learned std from 0.6, normalised obs and rewards",
+        Args(num_envs=8, vector_mode="split", max_episode_steps=1600, update_timesteps=16384, update_epochs=10,
+             num_minibatches=32, actor_learning_rate=3e-4, critic_learning_rate=3e-4, gae_lambda=0.95, norm_adv=True,
              bootstrap_truncated=True, max_grad_norm=0.5, anneal_lr=True, norm_obs=True, norm_reward=True,
              learn_std=True, action_std_init=0.6, ent_coef=0.0),
         **BEYOND),

@@ -67,7 +67,7 @@ def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
             for process in getattr(envs.unwrapped, "processes", []):
                 if process.is_alive():
                     process.kill()
-        envs.close(terminate=interrupted) if vector_mode in ("async", "split") else envs.close()
+        envs.close(terminate=interrupted) if vector_mode == "async" else envs.close()
     except Exception:  # workers that died with the interrupt cannot be closed politely
         pass
 
@@ -144,7 +144,7 @@ class SplitVectorEnv:
         return (np.concatenate([obs, self.obs]), np.concatenate([rewards, self.rewards]),
                 np.concatenate([terminations, self.ends[0]]), np.concatenate([truncations, self.ends[1]]), {})
 
-    def close(self, terminate: bool = False) -> None:
+    def close(self) -> None:
         if self.closed:
             return
         self.closed = True
@@ -162,9 +162,9 @@ class SplitVectorEnv:
 
     def _wait(self) -> None:
         if not self._await(1, int(self.counters[0]), 0, self.helper.process.is_alive):
-            self.closed = True
-            self.local.close()
-            raise self.helper.died()
+            error = self.helper.died()  # read before close() shuts the pipe that may hold its error
+            self.close()
+            raise error
 
     def _await(self, index: int, value: int, me: int, alive, differs: bool = False) -> bool:
         """Until counters[index] == value (or, `differs`, until it no longer is): spin, then sleep on this
