@@ -33,16 +33,20 @@ import torch
 import tyro
 
 from common import check_cases, make_folder, script_module
+from cleanrl_style.plumbing.envs import EnvPoolVectorEnv
 from throughput import case_args, measure_ceiling, measure_trainer
 
 CASES = ["ppo:lunarlander-fast", "ppo_continuous:bipedalwalker-fast", "ddqn:cartpole-fast"]
 LAYOUTS = [("sync", False), ("split", False), ("sync", True), ("split", True)]  # (vector mode, pipelined)
+ENVPOOL_LAYOUTS = [("envpool", False), ("envpool", True)]  # for --envpool-cases
 
 
 @dataclass
 class Config:
     cases: list[str] = field(default_factory=lambda: list(CASES))
     """script:preset pairs, each at its preset's number of envs"""
+    envpool_cases: list[str] = field(default_factory=lambda: ["ppo:lunarlander-fast"])
+    """of those, the ones also measured with --vector-mode envpool, serial and pipelined"""
     rounds: int = 3
     """interleaved rounds: each measures every case in every layout"""
     min_steps: int = 60_000
@@ -63,10 +67,17 @@ def two_core_limit(sync_ceiling_sps: float, act_s: float, update_s: float, other
     return 2.0 / (1.0 / sync_ceiling_sps + act_s + update_s + other_s)
 
 
-def limit_of(row: dict) -> float:
-    serial = row["layouts"]["sync"]
+def limit_of(row: dict, mode: str = "sync") -> float:
+    """The 2-core limit of the case's envs in `mode`: sync (the env's CPU seconds at the one-process
+    ceiling) or envpool (at its one-thread ceiling), with the serial run's other seconds in that mode."""
+    serial = row["layouts"][mode]
     per_step = {phase: serial[f"{phase}_share"] / serial["sps"] for phase in ("act", "update", "other")}
-    return two_core_limit(row["ceiling_sync_sps"], per_step["act"], per_step["update"], per_step["other"])
+    ceiling = row["ceiling_sync_sps"] if mode == "sync" else row["ceiling_envpool_one_thread_sps"]
+    return two_core_limit(ceiling, per_step["act"], per_step["update"], per_step["other"])
+
+
+def layouts_of(name: str, config: Config) -> list[tuple[str, bool]]:
+    return LAYOUTS + (ENVPOOL_LAYOUTS if name in config.envpool_cases else [])
 
 
 def measure_round(name: str, preset: str, config: Config, runs_dir: str) -> dict:
@@ -75,15 +86,22 @@ def measure_round(name: str, preset: str, config: Config, runs_dir: str) -> dict
     min_steps = 500 if config.quick else config.min_steps
     ceiling_steps = 500 if config.quick else config.ceiling_steps
     row = {"case": f"{name}:{preset}", "num_envs": num_envs, "layouts": {}}
-    for mode in ("sync", "split"):
+    layouts = layouts_of(f"{name}:{preset}", config)
+    for mode in dict.fromkeys(mode for mode, _ in layouts):
         args = case_args(script, preset, mode, num_envs, runs_dir, config.quick)
         row[f"ceiling_{mode}_sps"] = measure_ceiling(script, args, ceiling_steps)
-    for mode, pipeline in LAYOUTS:
+        if mode == "envpool":  # its CPU seconds a step: one thread, as beside a pipelined learner on 2 cores
+            one_thread = EnvPoolVectorEnv(args.env_id, num_envs, args.seed, args.max_episode_steps, num_threads=1)
+            row["ceiling_envpool_one_thread_sps"] = measure_ceiling(script, args, ceiling_steps, one_thread)
+    for mode, pipeline in layouts:
         args = case_args(script, preset, mode, num_envs, runs_dir, config.quick, pipeline)
-        sps, shares, cores_busy = measure_trainer(name, args, min_steps)
-        row["layouts"][f"{mode}{' pipelined' if pipeline else ''}"] = {"sps": sps, "cores_busy": cores_busy,
-                                                                        **{f"{k}_share": v for k, v in shares.items()}}
+        sps, shares, cores_busy, processes = measure_trainer(name, args, min_steps)
+        row["layouts"][f"{mode}{' pipelined' if pipeline else ''}"] = {
+            "sps": sps, "cores_busy": cores_busy, **{f"{k}_share": v for k, v in shares.items()},
+            "processes": processes}
     row["limit_sps"] = limit_of(row)
+    if "envpool" in row["layouts"]:
+        row["limit_envpool_sps"] = limit_of(row, "envpool")
     print(json.dumps(row), flush=True)
     return row
 
@@ -94,6 +112,8 @@ def main(config: Config) -> list[dict]:
             rounds = json.load(f)["rounds"]
         for row in (row for cases in rounds for row in cases):
             row["limit_sps"] = limit_of(row)
+            if "envpool" in row["layouts"]:
+                row["limit_envpool_sps"] = limit_of(row, "envpool")
         write(rounds, config.output)
         return rounds
     torch.set_num_threads(1)
@@ -109,31 +129,50 @@ def main(config: Config) -> list[dict]:
 def write(rounds: list[list[dict]], output: str) -> None:
     with open(output + ".json", "w") as f:
         json.dump({"torch": torch.__version__, "cpus": os.cpu_count(), "rounds": rounds}, f, indent=1)
-    layouts = [f"{mode}{' pipelined' if pipeline else ''}" for mode, pipeline in LAYOUTS]
     lines = [f"Measured on {os.cpu_count()} CPU cores, torch {torch.__version__}, one torch thread, by "
-             "[both_cores.py](../both_cores.py), the rounds one after the other. SPS: env steps per second over whole "
-             "cycles after a warm-up; x serial: over the serial sync run of the same round; of limit: over the "
-             "round's 2-core limit (the env's CPU seconds at the sync ceiling and the serial run's other CPU seconds, "
-             "spread over two cores); cores: the CPU seconds of the trainer's process tree over its wall seconds.", ""]
+             "[both_cores.py](../both_cores.py), the rounds one after the other. Ceilings: the vector env alone under "
+             "random actions (envpool: its own thread count, and one thread for its CPU seconds a step). 2-core limit: "
+             "the env's CPU seconds a step (sync ceiling; envpool rows: its one-thread ceiling) and the serial run's "
+             "other CPU seconds a step, spread over two cores. SPS: env steps per second over whole cycles after a "
+             "warm-up; x serial: over the serial sync run of the same round; of limit: over its mode's 2-core limit; "
+             "cores: the CPU seconds of the trainer's process tree over its wall seconds; env, act, update: the shares "
+             "of wall time the script logs (pipelined: env and act are the collector's, update the learner's).", "",
+             "Per process, over the same window: cores, the seconds its threads ran over the wall seconds; on a core, "
+             "waiting for one (runnable while both cores were taken) and blocked (the rest: waiting on another "
+             "process) as shares of wall time, per process (a multi-threaded process, EnvPool's collector, counts "
+             "its threads, so its first two may pass 100%). The env helper's time on a core includes its spin while "
+             "it waits for the next step (at most 0.5 ms, yielding).", ""]
     for i, cases in enumerate(rounds):
-        lines += [f"Round {i + 1}", "", "| case | envs | ceiling sync | ceiling split | 2-core limit | layout | SPS "
-                  "| x serial | of limit | cores | env | act | update |", "|-|-|-|-|-|-|-|-|-|-|-|-|-|"]
+        lines += [f"Round {i + 1}", "", "| case | envs | ceiling sync | ceiling split | ceiling envpool | envpool one "
+                  "thread | 2-core limit | envpool 2-core limit |", "|-|-|-|-|-|-|-|-|"]
+        for row in cases:
+            cells = [f"{row[key]:.0f}" if key in row else "-" for key in (
+                "ceiling_sync_sps", "ceiling_split_sps", "ceiling_envpool_sps", "ceiling_envpool_one_thread_sps",
+                "limit_sps", "limit_envpool_sps")]
+            lines.append(f"| {row['case']} | {row['num_envs']} | " + " | ".join(cells) + " |")
+        lines += ["", "| case | layout | SPS | x serial | of limit | cores | env | act | update |",
+                  "|-|-|-|-|-|-|-|-|-|"]
+        processes = ["| case | layout | process | cores | on a core | waiting for a core | blocked |", "|-|-|-|-|-|-|-|"]
         for row in cases:
             serial = row["layouts"]["sync"]["sps"]
-            for layout in layouts:
-                m = row["layouts"][layout]
-                head = (f"| {row['case']} | {row['num_envs']} | {row['ceiling_sync_sps']:.0f} | "
-                        f"{row['ceiling_split_sps']:.0f} | {row['limit_sps']:.0f} |" if layout == layouts[0]
-                        else "| | | | | |")
+            for j, (layout, m) in enumerate(row["layouts"].items()):
+                limit = row["limit_envpool_sps"] if layout.startswith("envpool") else row["limit_sps"]
                 shares = " | ".join(f"{100 * m[f'{phase}_share']:.0f}%" for phase in ("env", "act", "update"))
-                lines.append(f"{head} {layout} | {m['sps']:.0f} | {m['sps'] / serial:.2f} | "
-                             f"{m['sps'] / row['limit_sps']:.2f} | {m['cores_busy']:.2f} | {shares} |")
-        lines.append("")
+                lines.append(f"| {row['case'] if j == 0 else ''} | {layout} | {m['sps']:.0f} | {m['sps'] / serial:.2f} "
+                             f"| {m['sps'] / limit:.2f} | {m['cores_busy']:.2f} | {shares} |")
+                for k, process in enumerate(m.get("processes", [])):
+                    count = f" x {process['count']}" if process["count"] > 1 else ""
+                    processes.append(
+                        f"| {row['case'] if j == k == 0 else ''} | {layout if k == 0 else ''} | "
+                        f"{process['process']}{count} | {process['cores']:.2f} | {100 * process['on_core']:.0f}% | "
+                        f"{100 * process['waiting_for_core']:.0f}% | {100 * process['blocked']:.0f}% |")
+        lines += [""] + processes + [""]
     summary = ["Over the rounds (min - max):", "", "| case | layout | x serial | of limit | cores |", "|-|-|-|-|-|"]
     for j, row in enumerate(rounds[0]):
-        for layout in layouts:
+        for layout in row["layouts"]:
+            limit = "limit_envpool_sps" if layout.startswith("envpool") else "limit_sps"
             ratios = [r[j]["layouts"][layout]["sps"] / r[j]["layouts"]["sync"]["sps"] for r in rounds]
-            limits = [r[j]["layouts"][layout]["sps"] / r[j]["limit_sps"] for r in rounds]
+            limits = [r[j]["layouts"][layout]["sps"] / r[j][limit] for r in rounds]
             cores = [r[j]["layouts"][layout]["cores_busy"] for r in rounds]
             summary.append(f"| {row['case']} | {layout} | {min(ratios):.2f} - {max(ratios):.2f} | "
                            f"{min(limits):.2f} - {max(limits):.2f} | {min(cores):.2f} - {max(cores):.2f} |")

@@ -32,6 +32,7 @@ import math
 import os
 import resource
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -99,9 +100,9 @@ def case_args(script, preset: str, mode: str, num_envs: int, runs_dir: str, quic
     return args
 
 
-def measure_ceiling(script, args, steps: int) -> float:
-    """Env steps per second of the vector env alone, under random actions drawn beforehand."""
-    envs = make_vector_env(args, script.make_env, tempfile.gettempdir())
+def measure_ceiling(script, args, steps: int, envs=None) -> float:
+    """Env steps per second of the vector env alone (args' or `envs`), under random actions drawn beforehand."""
+    envs = envs or make_vector_env(args, script.make_env, tempfile.gettempdir())
     envs.action_space.seed(args.seed)
     actions = [envs.action_space.sample() for _ in range(64)]
     envs.reset(seed=args.seed)
@@ -122,14 +123,113 @@ def cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
-def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, float], float]:
+class ProcessTree:
+    """While it is entered, a thread of this process samples every `interval` seconds, for this process
+    (the trainer, or with --pipeline the learner; the sampling thread left out) and each process it
+    forked, directly or not, the seconds its threads ran on a core and waited in the run queue for one
+    (Linux's /proc/<pid>/task/<tid>/schedstat, in nanoseconds). A process is named by its comm:
+    plumbing.processes names the collector and the env helper; other children are env workers."""
+
+    def __init__(self, interval: float = 0.05):
+        self.interval, self.samples = interval, {}  # pid -> (role, [(time, on a core, queued)])
+        self.threads = {}  # pid -> {tid: (on a core, queued)}, as last read
+        self.done, self.thread = threading.Event(), threading.Thread(target=self.run, daemon=True)
+
+    def __enter__(self) -> "ProcessTree":
+        self.sample(skip=None)  # before the trainer starts (and before this thread: nothing to leave out)
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.done.set()
+        self.thread.join()
+
+    def run(self) -> None:
+        sampler = threading.get_native_id()
+        while not self.done.wait(self.interval):
+            self.sample(sampler)
+        self.sample(sampler)  # after the trainer ends
+
+    def sample(self, skip: int | None) -> None:
+        me = os.getpid()
+        for pid in [me, *descendants(me)]:
+            threads = self.threads.setdefault(pid, {})
+            try:
+                for task in os.listdir(f"/proc/{pid}/task"):
+                    if skip is None or int(task) != skip:
+                        fields = (read_text(f"/proc/{pid}/task/{task}/schedstat") or "").split()
+                        if fields:
+                            threads[task] = (int(fields[0]) / 1e9, int(fields[1]) / 1e9)
+            except OSError:  # it ended since it was listed
+                continue
+            role = "main" if pid == me else read_text(f"/proc/{pid}/comm") or "env worker"
+            role = role if role in ROLES else "env worker"  # a child of the forked process or of gymnasium's
+            points = self.samples.get(pid, (role, []))[1]
+            # a thread that ended keeps its last seconds: the process's sums never go back
+            points.append((time.time(), sum(on for on, _ in threads.values()), sum(q for _, q in threads.values())))
+            self.samples[pid] = (role, points)  # as last named: a worker names itself once forked
+
+    def breakdown(self, start: float, end: float) -> list[dict]:
+        """Per role, over the wall seconds [start, end] (time.time()): how many processes, the cores they
+        kept busy (their seconds on a core over the wall seconds, summed), and per process on average the
+        shares of wall time on a core, waiting for one (runnable: the cores were taken), and blocked (the
+        rest: waiting for another process, a pipe, a sleep). A process counts if it lived through 90% of the
+        window or was sampled within two intervals of both ends (a worker stopped as the run ends may miss
+        its last sample); short-lived compilers are left out."""
+        roles = {}
+        for role, points in self.samples.values():
+            times, on_core, queued = (np.array(column) for column in zip(*points))
+            lived = min(times[-1], end) - max(times[0], start)
+            sampled_through = times[0] <= start + 2 * self.interval and times[-1] >= end - 2 * self.interval
+            if lived < 0.9 * (end - start) and not sampled_through:  # a compiler, or gone early
+                continue
+            on, waited = (max(0.0, float(np.diff(np.interp([start, end], times, x))[0]) / (end - start))
+                          for x in (on_core, queued))
+            roles.setdefault(role, []).append((on, waited))
+        return [{"process": role, "count": len(values), "cores": sum(on for on, _ in values),
+                 "on_core": float(np.mean([on for on, _ in values])),
+                 "waiting_for_core": float(np.mean([w for _, w in values])),
+                 "blocked": max(0.0, 1.0 - float(np.mean([on + w for on, w in values])))}
+                for role, values in sorted(roles.items(), key=lambda item: ROLES.index(item[0]))]
+
+
+ROLES = ["main", "collector", "env helper", "env worker"]
+
+
+def read_text(path: str) -> str | None:
+    try:
+        with open(path) as f:
+            return f.read().strip()
+    except OSError:
+        return None
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process forked by `pid`, its children's children included."""
+    found, frontier = [], [pid]
+    while frontier:
+        parent = frontier.pop()
+        try:
+            tasks = os.listdir(f"/proc/{parent}/task")
+        except OSError:  # it ended since it was listed
+            continue
+        for task in tasks:
+            children = read_text(f"/proc/{parent}/task/{task}/children") or ""
+            for child in map(int, children.split()):
+                found.append(child)
+                frontier.append(child)
+    return found
+
+
+def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, float], float, list[dict]]:
     """The trainer's env steps per second over a window after a warm-up, the shares of its wall
     time that the script itself logs (charts/time_env, time_act, time_update; `other` is the rest:
-    storage, bookkeeping, logging, the loop; None with --pipeline, whose shares overlap), and the
-    cores its process tree kept busy over its whole `main`. The window runs from one of the script's time logs to
-    its last: PPO logs after every update, so the window is whole rollout + update cycles counted as
-    vector steps x envs, as for the ceiling; DDQN logs every 1000 env steps, counted as it counts
-    them (autoreset steps, which store nothing, left out)."""
+    storage, bookkeeping, logging, the loop; None with --pipeline, whose shares overlap), the
+    cores its process tree kept busy over its whole `main`, and over the window each of its
+    processes' time on a core, waiting for one and blocked (ProcessTree.breakdown). The window runs
+    from one of the script's time logs to its last: PPO logs after every update, so the window is
+    whole rollout + update cycles counted as vector steps x envs, as for the ceiling; DDQN logs every
+    1000 env steps, counted as it counts them (autoreset steps, which store nothing, left out)."""
     script = script_module(name)
     # a folder of its own: run folders are named to the second, and two short runs can share one
     args = dataclasses.replace(args, runs_dir=tempfile.mkdtemp(dir=args.runs_dir))
@@ -140,7 +240,8 @@ def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, f
         start = args.learning_starts + 1000
         args = dataclasses.replace(args, total_timesteps=start + max(min_steps, 2000), total_episodes=10**9)
     cpu_before, wall_before = cpu_seconds(), time.perf_counter()
-    summary = script.main(args)
+    with ProcessTree() as tree:
+        summary = script.main(args)
     cores_busy = (cpu_seconds() - cpu_before) / (time.perf_counter() - wall_before)
     events = read_events(summary["run_dir"])
     logs = {phase: events.Scalars(f"charts/time_{phase}") for phase in PHASES[:-1]}
@@ -155,7 +256,12 @@ def measure_trainer(name: str, args, min_steps: int) -> tuple[float, dict[str, f
         window_steps = (len(steps) - 1 - first) * args.update_timesteps
     else:
         window_steps = steps[-1] - steps[first]
-    return window_steps / durations.sum(), shares, cores_busy
+    processes = tree.breakdown(wall[first], wall[-1])
+    for process in processes:  # the main process is the learner beside a collector, else the whole trainer
+        if process["process"] == "main":
+            process["process"] = "learner" if getattr(args, "pipeline", False) else "trainer"
+    return window_steps / durations.sum(), shares, cores_busy, processes
+
 
 def measure_ddqn_floor(args, iterations: int) -> tuple[float, float]:
     """Milliseconds per gradient step: the script's as its run takes it (replay sampling, the step on its
@@ -265,7 +371,7 @@ def main(config: Config) -> list[dict]:
                     continue
                 ceiling = measure_ceiling(script, runs[0][1], ceiling_steps)
                 for pipeline, args in runs:  # side by side with the one ceiling
-                    sps, shares, cores_busy = measure_trainer(name, args, min_steps)
+                    sps, shares, cores_busy, _ = measure_trainer(name, args, min_steps)
                     row = {"case": case, "env_id": args.env_id, "vector_mode": mode, "num_envs": n,
                            "pipeline": pipeline, "ceiling_sps": round(ceiling), "trainer_sps": round(sps),
                            "ratio": round(sps / ceiling, 3), "cores_busy": round(cores_busy, 2),

@@ -23,12 +23,20 @@ def test_quick_mode_measures_every_layout_and_writes_its_files(tmp_path):
     output = str(tmp_path / "both_cores")
     (cases,) = both_cores.main(both_cores.Config(cases=["ppo:lunarlander-fast"], quick=True, output=output))
     (row,) = cases
-    assert set(row["layouts"]) == {"sync", "split", "sync pipelined", "split pipelined"}
-    assert row["ceiling_sync_sps"] > 0 and row["ceiling_split_sps"] > 0 and row["limit_sps"] > 0
+    assert list(row["layouts"]) == ["sync", "split", "sync pipelined", "split pipelined", "envpool",
+                                    "envpool pipelined"]
+    assert all(row[f"ceiling_{mode}_sps"] > 0 for mode in ("sync", "split", "envpool", "envpool_one_thread"))
+    assert row["limit_sps"] > 0 and row["limit_envpool_sps"] > 0
     assert all(layout["sps"] > 0 and layout["cores_busy"] > 0 for layout in row["layouts"].values())
+    # each layout's processes, by the names plumbing gives them
+    names = {layout: [process["process"] for process in m["processes"]] for layout, m in row["layouts"].items()}
+    assert names["sync"] == names["envpool"] == ["trainer"] and names["split"] == ["trainer", "env helper"]
+    assert names["sync pipelined"] == names["envpool pipelined"] == ["learner", "collector"]
+    assert names["split pipelined"] == ["learner", "collector", "env helper"]
     assert json.load(open(output + ".json"))["rounds"] == [[json.loads(json.dumps(row))]]
     table = open(output + ".md").read()
-    assert "| ppo:lunarlander-fast | 8 |" in table and "| | | | | | split pipelined |" in table
+    assert "| ppo:lunarlander-fast | 8 |" in table and "|  | split pipelined |" in table
+    assert "|  |  | env helper |" in table
     # the tables written again from the JSON alone are the same
     both_cores.main(both_cores.Config(output=output, rewrite=True))
     assert open(output + ".md").read() == table

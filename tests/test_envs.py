@@ -25,6 +25,11 @@ class Args:
     capture_video: bool = False
 
 
+@dataclass
+class PipelinedArgs(Args):
+    pipeline: bool = False
+
+
 def make_env(env_id, idx, max_episode_steps, capture_video, run_dir):
     return lambda: gym.make(env_id, max_episode_steps=max_episode_steps)
 
@@ -42,6 +47,14 @@ def test_every_mode_gives_num_envs_envs_with_the_time_limit(mode):
         assert truncated.all()  # every env ended by its 20th step, by the time limit or the pole
     finally:
         envs.close_envs(vector_env, mode, interrupted=False)
+
+
+@pytest.mark.parametrize("pipeline, threads", [(False, 0), (True, max(1, (os.cpu_count() or 2) - 1))])
+def test_envpool_leaves_pipelines_learner_a_core(pipeline, threads):
+    # 0 is EnvPool's own choice, a thread per core; beside a learner, one fewer
+    vector_env = envs.make_vector_env(PipelinedArgs("envpool", pipeline=pipeline), make_env, "unused")
+    assert vector_env.pool.config["num_threads"] == threads
+    vector_env.close()
 
 
 def test_sync_and_async_use_the_scripts_own_factory():

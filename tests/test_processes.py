@@ -104,6 +104,15 @@ def test_messages_cross_and_close_stops_the_process():
     assert_gone({pid})
 
 
+def test_the_process_is_named_as_the_worker_for_top_and_the_breakdown():
+    worker = processes.Worker("env helper", echo, "got")
+    worker.send(("hello",))
+    worker.receive()  # it runs its target, so it has named itself
+    with open(f"/proc/{worker.process.pid}/comm") as f:
+        assert f.read().strip() == "env helper"
+    worker.close()
+
+
 def test_an_exception_in_the_process_reaches_the_learner_in_one_line():
     worker = processes.Worker("collector", raise_at_once)
     with pytest.raises(processes.WorkerFailed) as error:

@@ -3,10 +3,12 @@ Its timings are benchmark output, never test assertions."""
 
 import csv
 import os
+import time
 
 import pytest
 
 import throughput
+from cleanrl_style.plumbing import processes
 
 
 @pytest.mark.slow
@@ -36,3 +38,49 @@ def test_quick_mode_writes_the_table_the_csv_and_the_plot(tmp_path):
     assert "| ppo:cartpole | CartPole-v1 | sync | 2 | yes |" in table
     assert "| ddqn:cartpole | CartPole-v1 | sync | 1 | yes |" in table
     assert os.path.getsize(output + ".png") > 10_000
+
+
+def spin(connection, control):
+    while not control.stop[0]:
+        pass
+
+
+def sleep(connection, control):
+    while not control.stop[0]:
+        time.sleep(0.01)
+
+
+def test_the_breakdown_tells_a_busy_process_from_a_blocked_one_by_its_name():
+    # a spinning "collector" and a sleeping "env helper" beside this process, which sleeps too
+    with throughput.ProcessTree(interval=0.02) as tree:
+        busy, idle = processes.Worker("collector", spin), processes.Worker("env helper", sleep)
+        time.sleep(0.3)  # both have named themselves
+        start = time.time()
+        time.sleep(1.0)
+        end = time.time()
+        busy.close(), idle.close()
+    rows = {row["process"]: row for row in tree.breakdown(start, end)}
+    assert list(rows) == ["main", "collector", "env helper"] and all(row["count"] == 1 for row in rows.values())
+    for row in rows.values():  # the three shares of a one-thread process add up to its wall time
+        assert row["on_core"] + row["waiting_for_core"] + row["blocked"] == pytest.approx(1, abs=0.02)
+        assert row["cores"] == row["on_core"]
+    # a spinner runs whenever a core is free (two cores, nothing else busy: nearly always)
+    assert rows["collector"]["on_core"] > 0.5 and rows["collector"]["blocked"] < 0.1
+    for name in ("main", "env helper"):
+        assert rows[name]["on_core"] < 0.1 and rows[name]["blocked"] > 0.8
+
+
+def test_a_process_that_did_not_live_through_the_window_is_left_out():
+    tree = throughput.ProcessTree()
+    tree.samples = {1: ("main", [(0.0, 0.0, 0.0), (10.0, 5.0, 1.0)]),
+                    2: ("collector", [(0.0, 0.0, 0.0), (8.0, 8.0, 0.0)]),  # gone at 80% of the window
+                    3: ("env worker", [(1.0, 0.0, 0.0), (10.0, 9.0, 0.0)]),  # started at 10%: 90% counts
+                    4: ("env worker", [(0.5, 0.0, 0.0), (10.0, 9.5, 0.0)])}
+    rows = tree.breakdown(0.0, 10.0)
+    assert [row["process"] for row in rows] == ["main", "env worker"]
+    assert rows[0]["on_core"] == pytest.approx(0.5) and rows[0]["waiting_for_core"] == pytest.approx(0.1)
+    assert rows[0]["blocked"] == pytest.approx(0.4)
+    # two env workers: their cores add up, their shares are each one's on average (before a process starts,
+    # the interpolation holds its first sample: nothing ran)
+    assert rows[1]["count"] == 2 and rows[1]["cores"] == pytest.approx(1.85)
+    assert rows[1]["on_core"] == pytest.approx(0.925)

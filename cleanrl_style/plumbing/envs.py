@@ -20,7 +20,10 @@ def make_vector_env(args, make_env, run_dir: str) -> gym.vector.VectorEnv:
         return gym.make_vec(args.env_id, num_envs=args.num_envs, vectorization_mode="vector_entry_point",
                             max_episode_steps=args.max_episode_steps)
     if args.vector_mode == "envpool":
-        return EnvPoolVectorEnv(args.env_id, args.num_envs, args.seed, args.max_episode_steps)
+        # beside --pipeline's learner, one thread fewer than the cores: the learner keeps a core (its update
+        # bounds the run: benchmarks/results/both_cores.md); alone, EnvPool's own choice (a thread per core)
+        threads = max(1, (os.cpu_count() or 2) - 1) if getattr(args, "pipeline", False) else 0
+        return EnvPoolVectorEnv(args.env_id, args.num_envs, args.seed, args.max_episode_steps, threads)
     thunks = [make_env(args.env_id, i, args.max_episode_steps, args.capture_video, run_dir) for i in range(args.num_envs)]
     if args.vector_mode == "async":
         return gym.vector.AsyncVectorEnv(thunks)
@@ -34,14 +37,14 @@ class EnvPoolVectorEnv:
     that the loop uses. Seeds are fixed when the pool is made; its Box2D observation bounds are
     wrong ([1.2e-38, 3.4e38]) and are never read here."""
 
-    def __init__(self, env_id: str, num_envs: int, seed: int, max_episode_steps: int):
+    def __init__(self, env_id: str, num_envs: int, seed: int, max_episode_steps: int, num_threads: int = 0):
         import warnings
 
         import envpool
 
         with warnings.catch_warnings():  # its spaces' float64 bounds, cast to float32, warn
             warnings.simplefilter("ignore", UserWarning)
-            self.pool = envpool.make_gymnasium(env_id, num_envs=num_envs, seed=seed,
+            self.pool = envpool.make_gymnasium(env_id, num_envs=num_envs, seed=seed, num_threads=num_threads,
                                                max_episode_steps=max_episode_steps)
             self.single_observation_space = self.pool.observation_space
             self.single_action_space = self.pool.action_space

@@ -287,10 +287,13 @@ class Worker:
         self.connection.close()
 
 
-def die_with_parent(parent_pid: int) -> None:
-    """Have the kernel SIGKILL this process when its parent dies (Linux's PR_SET_PDEATHSIG)."""
+def die_with_parent(parent_pid: int, name: str) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux's PR_SET_PDEATHSIG), and name it
+    (PR_SET_NAME: `top`, `ps -o comm` and benchmarks/throughput.py's breakdown tell it from the learner)."""
     try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+        prctl(1, signal.SIGKILL)
+        prctl(15, ctypes.c_char_p(name.encode()[:15]))
     except (OSError, AttributeError):  # no prctl: the pipe's end still stops the process
         pass
     if os.getppid() != parent_pid:  # the parent died before prctl took effect
@@ -300,7 +303,7 @@ def die_with_parent(parent_pid: int) -> None:
 def run_worker(target, connection, control: Control, parent_pid: int, args: tuple) -> None:
     """The second process's life around its target: it dies with the learner, leaves Ctrl-C and SIGTERM
     to it, reports an exception in one line, and says when it is done."""
-    die_with_parent(parent_pid)
+    die_with_parent(parent_pid, multiprocessing.current_process().name)
     for signum in (signal.SIGINT, signal.SIGTERM):  # the learner's to handle, for both (and the envs forked here)
         signal.signal(signum, signal.SIG_IGN)
     try:
