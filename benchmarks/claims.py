@@ -20,6 +20,9 @@ Each claim is a metric computed per seed and a test that decides it:
 - a spread ("higher variance"): the std over seeds at least 1.5x the best's (reproduced), at
   most 1/1.5x (not reproduced), or in between (inconclusive), with as many seeds as a
   difference of two settings needs (above).
+- more seeds: an interval claim (against the best, or against zero) still inconclusive gets the
+  next block of 5 seeds, up to most_seeds(), and every look at it uses the 1 - 2 * TAIL / looks
+  interval (Bonferroni over the looks it may take; see look_tail); levels and spreads read seeds 1-5.
 A claim whose presets the sweep has not finished reads "not run".
 """
 
@@ -109,30 +112,61 @@ def smallest_p(seeds: int, other: int | None = None) -> float:
     return 1.0 / math.comb(seeds + other, seeds)
 
 
-def too_few_seeds(seeds: int, other: int | None = None) -> str | None:
-    """Why `seeds` (against `other`) cannot support a difference at the 95% interval's level, or None."""
+def too_few_seeds(seeds: int, other: int | None = None, tail: float = TAIL) -> str | None:
+    """Why `seeds` (against `other`) cannot support a difference at the interval's level (`tail` on
+    each side), or None."""
     p = smallest_p(seeds, other)
-    if p <= TAIL:
+    if p <= tail:
         return None
     counts = f"{seeds} against {other} seeds" if other is not None else f"{seeds} seeds against 0"
-    return f"too few seeds: {counts} reach at best p = {p:.3f} in an exact test, above {TAIL}"
+    return f"too few seeds: {counts} reach at best p = {p:.4f} in an exact test, above {tail:g}"
 
 
-def against_best(values: list[float], best: list[float], direction: int, what: str) -> tuple[str, str]:
-    """(verdict, why) for 'the variation's metric is lower (direction -1) / higher (+1) than the best's'."""
-    low, high = difference_interval(values, best)
+# --- more seeds, where they can decide --------------------------------------------------------
+# The rule was fixed before any seed past the fifth ran. A claim decided by an interval (against
+# the best setting, or a trend against 0) is looked at after each block of BLOCK seeds, up to
+# most_seeds(); at every look, the first included, its interval is the (1 - 2 * TAIL / looks)
+# one (Bonferroni: the 5% error split evenly over the looks the claim may take), so that
+# stopping at the first look that decides cannot make a verdict more likely than 5% with no
+# effect there. A claim still inconclusive at a look before the last gets the next block.
+# Levels and spreads (in_range, never_reaches, wider_spread, converges_tightly) are rules on an
+# effect's size, not tests: they are decided on the first block alone.
+BLOCK = 5
+
+
+def most_seeds(script: str) -> int:
+    """The most seeds a claim's settings get: 20 on CartPole and LunarLander, 10 on BipedalWalker,
+    whose runs take 10 to 20 minutes each."""
+    return 10 if script == "ppo_continuous" else 20
+
+
+def look_tail(script: str) -> float:
+    """The tail on each side of a sequential claim's interval, at every one of its looks."""
+    return TAIL / (most_seeds(script) // BLOCK)
+
+
+def against_best(values: list[float], best: list[float], direction: int, what: str,
+                 tail: float = TAIL) -> tuple[str, str]:
+    """(verdict, why) for 'the variation's metric is lower (direction -1) / higher (+1) than the best's',
+    at the (1 - 2 * tail) interval."""
+    low, high = difference_interval(values, best, confidence=1 - 2 * tail)
     why = (f"{what}: IQM {iqm_text(values)} against the best setting's {iqm_text(best)} (mean +/- std "
            f"{mean_std(values)} and {mean_std(best)}; seeds {len(values)} and {len(best)}); difference of IQMs "
-           f"{iqm(values) - iqm(best):+.1f}, 95% interval [{low:+.1f}, {high:+.1f}]; probability of improvement "
-           f"{probability_of_improvement(values, best):.2f}")
-    return decide(direction, low, high, too_few_seeds(len(values), len(best)), why)
+           f"{iqm(values) - iqm(best):+.1f}, {level_text(tail)} interval [{low:+.1f}, {high:+.1f}]; probability of "
+           f"improvement {probability_of_improvement(values, best):.2f}")
+    return decide(direction, low, high, too_few_seeds(len(values), len(best), tail), why)
 
 
-def against_zero(values: list[float], direction: int, what: str) -> tuple[str, str]:
-    """(verdict, why) for 'the metric is below (direction -1) / above (+1) zero'."""
-    low, high = iqm_interval(values)
-    why = f"{what}: IQM {iqm_text(values)} (mean +/- std {mean_std(values)}) over {len(values)} seeds"
-    return decide(direction, low, high, too_few_seeds(len(values)), why)
+def against_zero(values: list[float], direction: int, what: str, tail: float = TAIL) -> tuple[str, str]:
+    """(verdict, why) for 'the metric is below (direction -1) / above (+1) zero', at the (1 - 2 * tail) interval."""
+    low, high = iqm_interval(values, confidence=1 - 2 * tail)
+    why = (f"{what}: IQM {iqm_text(values)} (mean +/- std {mean_std(values)}) over {len(values)} seeds; "
+           f"{level_text(tail)} interval [{low:+.1f}, {high:+.1f}]")
+    return decide(direction, low, high, too_few_seeds(len(values), tail=tail), why)
+
+
+def level_text(tail: float) -> str:
+    return f"{100 * (1 - 2 * tail):g}%"
 
 
 def decide(direction: int, low: float, high: float, too_few: str | None, why: str) -> tuple[str, str]:
@@ -182,7 +216,19 @@ class Claim:
 
 
 def compare(metric: Callable[[Run], float], direction: int, what: str):
-    return lambda runs, best: against_best([metric(r) for r in runs], [metric(r) for r in best], direction, what)
+    """A sequential claim: the variation's metric against the best setting's, at the look's interval."""
+    def test(runs: list[Run], best: list[Run], tail: float = TAIL) -> tuple[str, str]:
+        return against_best([metric(r) for r in runs], [metric(r) for r in best], direction, what, tail)
+    test.sequential = True
+    return test
+
+
+def trend(metric: Callable[[Run], float], direction: int, what: str):
+    """A sequential claim: the metric against 0, at the look's interval."""
+    def test(runs: list[Run], best: None, tail: float = TAIL) -> tuple[str, str]:
+        return against_zero([metric(r) for r in runs], direction, what, tail)
+    test.sequential = True
+    return test
 
 
 def never_reaches(level: float):
@@ -211,8 +257,8 @@ learns_sooner = compare(mean_return_over_steps, -1, "mean return over the run's 
 
 CLAIMS = [
     Claim("ddqn", "cartpole", "the dips shrink over the 500 episodes ((mean - std) trends upwards)",
-          lambda runs, _: against_zero([episodes_mean(401, 500)(r) - episodes_mean(201, 300)(r) for r in runs], +1,
-                                       "mean return of episodes 401-500 minus that of episodes 201-300")),
+          trend(lambda r: episodes_mean(401, 500)(r) - episodes_mean(201, 300)(r), +1,
+                "mean return of episodes 401-500 minus that of episodes 201-300")),
     Claim("ddqn", "cartpole-buffer-3000", "capacity 3000: the dips are even larger than with 1000",
           compare(shortfall_after_solving, +1, "mean shortfall from 500 after the first 500-step episode"),
           best="cartpole"),
@@ -232,8 +278,7 @@ CLAIMS = [
     Claim("ddqn", "lunarlander-train-freq-12", "f=12: worse overall performance",
           compare(episodes_mean(1, 1000), -1, "mean return of all 1000 episodes"), best="lunarlander"),
     Claim("ddqn", "lunarlander-train-freq-12", "f=12: trended downwards in the last 200 episodes",
-          lambda runs, _: against_zero([late_slope(200)(r) for r in runs], -1,
-                                       "slope of the return over the last 200 episodes, per 100 episodes")),
+          trend(late_slope(200), -1, "slope of the return over the last 200 episodes, per 100 episodes")),
     Claim("ppo", "lunarlander", "the best setting converges close to 200",
           lambda runs, _: in_range(float(np.mean([final_return(r) for r in runs])), 150, 250,
                                    "mean over seeds of the final return (last 100 episodes)")),
@@ -253,7 +298,7 @@ CLAIMS = [
     Claim("ppo_continuous", "bipedalwalker-epochs-10", "K=10 learns slower and less stably than K=80",
           learns_sooner, best="bipedalwalker"),
     Claim("ppo_continuous", "bipedalwalker-update-1500", "updating every 1500 steps never ends up learning",
-          lambda runs, _: against_zero([final_return(r) for r in runs], -1, "final return (last 100 episodes)")),
+          trend(final_return, -1, "final return (last 100 episodes)")),
     Claim("ppo_continuous", "bipedalwalker-update-30000", "updating every 30000 steps learns, but much slower",
           learns_sooner, best="bipedalwalker"),
     Claim("ppo_continuous", "bipedalwalker-actor-lr-3e-3", "an actor lr of 3e-3, above the critic's 1e-3, is not beneficial",
@@ -262,21 +307,52 @@ CLAIMS = [
 
 
 def judge(claims: list[Claim], runs: dict[tuple[str, str], list[Run]]) -> list[dict]:
-    """One row per claim: verdict and why, or 'not run' where a preset it needs is missing."""
+    """One row per claim: verdict and why, or 'not run' where a preset it needs is missing. A
+    sequential claim is decided at its last whole block of seeds (look k uses seeds 1 to 5k of each
+    setting) at look_tail's level; still inconclusive before its last look, its row's `wants` names
+    the seeds of the next block for each of its presets. Any other claim reads the first block."""
     rows = []
     for claim in claims:
         needed = [(claim.script, claim.preset)] + ([(claim.script, claim.best)] if claim.best else [])
         missing = [f"{s}:{p}" for s, p in needed if not runs.get((s, p))]
+        wants = {}
         if missing:
             verdict, why = "not run", f"no finished runs of {', '.join(missing)} yet"
+        elif getattr(claim.decide, "sequential", False):
+            looks = most_seeds(claim.script) // BLOCK
+            look = max(1, min(looks, min(len(runs[key]) for key in needed) // BLOCK))
+            seeds = look * BLOCK
+            best = runs[(claim.script, claim.best)][:seeds] if claim.best else None
+            verdict, why = claim.decide(runs[(claim.script, claim.preset)][:seeds], best, look_tail(claim.script))
+            why += f" [look {look} of {looks}]"
+            if verdict == "inconclusive" and look < looks:
+                wants = {f"{s}:{p}": (seeds + 1, seeds + BLOCK) for s, p in needed}
+                why += f"; next: seeds {seeds + 1}-{seeds + BLOCK}"
+            elif verdict == "inconclusive":
+                why += (f"; at {seeds} seeds, the most this study gives the env, the interval still holds 0: "
+                        "any effect is smaller than the seeds' spread can show")
         else:
-            best = runs[(claim.script, claim.best)] if claim.best else None
-            verdict, why = claim.decide(runs[(claim.script, claim.preset)], best)
+            best = runs[(claim.script, claim.best)][:BLOCK] if claim.best else None
+            verdict, why = claim.decide(runs[(claim.script, claim.preset)][:BLOCK], best)
         rows.append({"script": claim.script, "preset": claim.preset, "best": claim.best, "claim": claim.text,
-                     "verdict": verdict, "why": why})
+                     "verdict": verdict, "why": why, "wants": wants})
     return rows
 
 
+def next_blocks(rows: list[dict]) -> dict[tuple[int, int], list[str]]:
+    """{(first seed, last seed): presets} that the rows' undecided claims want next, each preset once,
+    at the furthest block any of its claims wants."""
+    furthest: dict[str, tuple[int, int]] = {}
+    for row in rows:
+        for preset, block in row["wants"].items():
+            furthest[preset] = max(furthest.get(preset, block), block)
+    blocks: dict[tuple[int, int], list[str]] = {}
+    for preset, block in furthest.items():
+        blocks.setdefault(block, []).append(preset)
+    return dict(sorted(blocks.items()))
+
+
+MORE_SEEDS_SWEEP = "more-seeds"  # the sweep whose records hold every seed past the fifth
 BEGIN, END = "<!-- claims.py: begin -->", "<!-- claims.py: end -->"
 HEADER = """# Reproducing the report's study
 
@@ -353,6 +429,9 @@ def main(config: Config) -> list[dict]:
     for r in rows:
         print(f"{r['verdict']:>15}  {r['script']}:{r['preset']}  {r['claim']}")
     print(config.output)
+    for (first, last), presets in next_blocks(rows).items():
+        print(f"the next seeds: reproduce.py --sweep {MORE_SEEDS_SWEEP} --records-root results/records --workers 2 "
+              f"--first-seed {first} --seeds {last - first + 1} --presets {' '.join(presets)}")
     return rows
 
 

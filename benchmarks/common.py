@@ -86,6 +86,12 @@ def load_sweep(runs_root: str, sweep: str, records_root: str | None = None) -> d
     """{(script, preset): [Run per finished seed]} of a sweep, in seed order; unfinished runs are
     left out. A seed without a finished run folder under runs_root is read from its record under
     records_root, if one is given and holds it."""
+    return {key: [seeds[seed] for seed in sorted(seeds)]
+            for key, seeds in load_sweep_seeds(runs_root, sweep, records_root).items()}
+
+
+def load_sweep_seeds(runs_root: str, sweep: str, records_root: str | None = None) -> dict[tuple[str, str], dict[int, Run]]:
+    """load_sweep's runs by seed: {(script, preset): {seed: Run}}."""
     found: dict[tuple[str, str, str], Run] = {}
     pattern = os.path.join(glob.escape(os.path.join(runs_root, sweep)), "*", "*", "seed-*", "*", COMPLETED)
     for marker in sorted(glob.glob(pattern)):
@@ -102,19 +108,22 @@ def load_sweep(runs_root: str, sweep: str, records_root: str | None = None) -> d
                    os.path.basename(path)[:-len(RECORD_SUFFIX)])
             if key not in found:
                 found[key] = read_record(path)
-    runs: dict[tuple[str, str], list[Run]] = {}
+    runs: dict[tuple[str, str], dict[int, Run]] = {}
     for (script, preset, seed) in sorted(found, key=lambda k: (k[0], k[1], int(k[2].removeprefix("seed-")))):
-        runs.setdefault((script, preset), []).append(found[script, preset, seed])
+        runs.setdefault((script, preset), {})[int(seed.removeprefix("seed-"))] = found[script, preset, seed]
     return runs
 
 
 def load_sweeps(runs_root: str, sweeps: list[str], records_root: str | None = None) -> dict[tuple[str, str], list[Run]]:
-    """The finished runs of several sweeps; a preset in two comes from the first named."""
-    runs: dict[tuple[str, str], list[Run]] = {}
+    """The finished runs of several sweeps, each preset's seeds in order; a seed of a preset in two
+    sweeps comes from the first named (so a sweep of later seeds, such as claims.py's more-seeds,
+    adds to the settings' first five)."""
+    merged: dict[tuple[str, str], dict[int, Run]] = {}
     for sweep in sweeps:
-        for key, seeds in load_sweep(runs_root, sweep, records_root).items():
-            runs.setdefault(key, seeds)
-    return runs
+        for key, seeds in load_sweep_seeds(runs_root, sweep, records_root).items():
+            for seed, run in seeds.items():
+                merged.setdefault(key, {}).setdefault(seed, run)
+    return {key: [seeds[seed] for seed in sorted(seeds)] for key, seeds in merged.items()}
 
 
 # --- records: a finished run in a small file, to commit -----------------------------------------

@@ -86,7 +86,7 @@ def test_two_seeds_against_two_are_inconclusive_whatever_their_interval():
     assert common.difference_interval([1.0, 2.0], [11.0, 12.0])[1] < 0
     verdict, why = claims.against_best([1.0, 2.0], [11.0, 12.0], -1, "metric")
     assert verdict == "inconclusive"
-    assert why.endswith("; too few seeds: 2 against 2 seeds reach at best p = 0.167 in an exact test, above 0.025 "
+    assert why.endswith("; too few seeds: 2 against 2 seeds reach at best p = 0.1667 in an exact test, above 0.025 "
                         "(the interval alone: reproduced)")
     assert claims.against_best([1.0], [2.0], -1, "metric")[0] == "inconclusive"  # one seed: nothing to resample
     # five seeds against 0, all below it: the interval excludes 0, an exact test reaches only p = 1/32
@@ -122,9 +122,9 @@ def test_a_tight_spread_far_from_500_is_no_convergence():
 
 
 def test_judge_marks_claims_without_runs_and_renders_every_claim():
-    runs = {("ddqn", "cartpole"): [run(np.full(500, 500.0 - 10 * k)) for k in range(4)],
+    runs = {("ddqn", "cartpole"): [run(np.full(500, 500.0 - 10 * k)) for k in range(5)],
             ("ddqn", "cartpole-buffer-500"): [run(np.r_[np.full(400, 500.0), np.full(100, 100.0 + 10 * k)])
-                                              for k in range(4)]}
+                                              for k in range(5)]}
     rows = claims.judge(claims.CLAIMS, runs)
     assert len(rows) == len(claims.CLAIMS)
     by_preset = {(r["preset"], r["claim"]): r["verdict"] for r in rows}
@@ -135,6 +135,67 @@ def test_judge_marks_claims_without_runs_and_renders_every_claim():
     block = claims.render(rows)
     assert block.count("\n| ") == len(rows) + 1  # the header and a row per claim
     assert "Verdicts: 1 reproduced, " in block
+
+
+def test_each_look_splits_the_error_evenly_over_the_looks_a_claim_may_take():
+    # CartPole and LunarLander: 4 looks (5, 10, 15, 20 seeds), each at 1 - 0.05 / 4; BipedalWalker: 2 looks
+    assert claims.look_tail("ddqn") == claims.look_tail("ppo") == pytest.approx(0.00625)
+    assert claims.look_tail("ppo_continuous") == pytest.approx(0.0125)
+    values, best = [1.0, 4.0, 2.0, 6.0, 3.0], [5.0, 9.0, 7.0, 8.0, 12.0]
+    verdict, why = claims.against_best(values, best, -1, "metric", tail=0.00625)
+    low, high = common.difference_interval(values, best, confidence=0.9875)
+    assert f"98.75% interval [{low:+.1f}, {high:+.1f}]" in why
+    assert verdict == ("reproduced" if high < 0 else "inconclusive")
+    # the wider interval of a look holds 0 where the 95% one does not
+    values, best = [1.0, 2.0, 3.0, 4.0, 5.0], [3.5, 4.5, 5.5, 6.5, 7.5]
+    assert common.difference_interval(values, best)[1] < 0 < common.difference_interval(values, best, 0.9875)[1]
+    assert claims.against_best(values, best, -1, "metric")[0] == "reproduced"
+    assert claims.against_best(values, best, -1, "metric", tail=0.00625)[0] == "inconclusive"
+    # 5 seeds against 0 never suffice at a look's tail (1/32); 8 do (1/256 < 0.00625)
+    assert claims.too_few_seeds(7, tail=0.00625) and claims.too_few_seeds(8, tail=0.00625) is None
+
+
+BUFFER_500 = "capacity 500: worse performance towards the end of the 500 episodes"
+
+
+def cartpole_runs(best_level: list[float], variation_level: list[float]) -> dict:
+    """Seeds of ddqn cartpole and cartpole-buffer-500 whose episodes 401-500 return the levels given."""
+    return {("ddqn", "cartpole"): [run(np.full(500, level)) for level in best_level],
+            ("ddqn", "cartpole-buffer-500"): [run(np.full(500, level)) for level in variation_level]}
+
+
+def test_a_sequential_claim_reads_whole_blocks_and_asks_for_the_next():
+    (claim,) = [c for c in claims.CLAIMS if c.text == BUFFER_500]
+    # seeds 1-5 overlap; seeds 6-7 would decide it but do not make a block: look 1 reads seeds 1-5 alone
+    runs = cartpole_runs([300, 320, 340, 360, 380, 500, 500], [310, 330, 350, 370, 390, 0, 0])
+    (row,) = claims.judge([claim], runs)
+    assert row["verdict"] == "inconclusive" and "[look 1 of 4]" in row["why"] and "seeds 5 and 5" in row["why"]
+    assert row["wants"] == {"ddqn:cartpole-buffer-500": (6, 10), "ddqn:cartpole": (6, 10)}
+    assert row["why"].endswith("; next: seeds 6-10")
+    # seeds 6-10 make look 2, on 10 seeds each: lower for sure
+    runs = cartpole_runs([300, 320, 340, 360, 380] + [500] * 5, [310, 330, 350, 370, 390] + [0] * 5)
+    (row,) = claims.judge([claim], runs)
+    assert row["verdict"] == "reproduced" and "[look 2 of 4]" in row["why"] and row["wants"] == {}
+    # the last look: no more seeds, and the reason why it stays open
+    levels = list(np.tile([300.0, 320.0, 340.0, 360.0, 380.0], 4))
+    (row,) = claims.judge([claim], cartpole_runs(levels, [level + 10 for level in levels]))
+    assert row["verdict"] == "inconclusive" and "[look 4 of 4]" in row["why"] and row["wants"] == {}
+    assert "at 20 seeds, the most this study gives the env, the interval still holds 0" in row["why"]
+
+
+def test_a_level_is_decided_on_the_first_block_whatever_seeds_follow():
+    (claim,) = [c for c in claims.CLAIMS if c.text == "the best setting converges close to 200"]
+    runs = {("ppo", "lunarlander"): [run(np.full(100, 200.0))] * 5 + [run(np.full(100, -900.0))] * 5}
+    (row,) = claims.judge([claim], runs)
+    assert row["verdict"] == "reproduced" and row["why"].startswith("mean over seeds of the final return "
+                                                                     "(last 100 episodes): 200.0")
+
+
+def test_the_next_blocks_name_each_preset_once_at_its_furthest_block():
+    rows = [{"wants": {"ddqn:cartpole": (6, 10), "ddqn:cartpole-buffer-500": (6, 10)}},
+            {"wants": {"ddqn:cartpole": (11, 15), "ddqn:cartpole-buffer-3000": (11, 15)}}, {"wants": {}}]
+    assert claims.next_blocks(rows) == {(6, 10): ["ddqn:cartpole-buffer-500"],
+                                        (11, 15): ["ddqn:cartpole", "ddqn:cartpole-buffer-3000"]}
 
 
 def test_a_second_run_rewrites_only_the_generated_block(tmp_path):
@@ -228,3 +289,15 @@ def test_the_study_time_sums_each_sweeps_runs_and_names_the_longest_presets():
         "| `a` | 3 | 0.5 | 0.3 | `ppo:x` 15, `ppo:y` 1 |",
         "| `b` | 1 | 2.0 | 1.0 | `ddqn:z` 120 |",
         "| all | 4 | 2.5 | 1.3 | |"]
+
+
+def test_sweeps_add_their_seeds_and_the_first_named_keeps_a_seed_both_hold(tmp_path):
+    records = str(tmp_path / "records")
+    for sweep, seed, level in (("report", 1, 1.0), ("report", 2, 2.0), ("more-seeds", 2, -2.0), ("more-seeds", 3, 3.0),
+                               ("more-seeds", 10, 10.0)):
+        common.write_record(common.Run(np.full(2, level), np.array([5, 10]), np.zeros(2), {}),
+                            common.record_path(records, sweep, "ddqn", "cartpole", seed))
+    runs = common.load_sweeps(str(tmp_path / "runs"), ["report", "more-seeds"], records)
+    assert [run.returns[0] for run in runs[("ddqn", "cartpole")]] == [1.0, 2.0, 3.0, 10.0]  # in seed order
+    runs = common.load_sweeps(str(tmp_path / "runs"), ["more-seeds", "report"], records)
+    assert [run.returns[0] for run in runs[("ddqn", "cartpole")]] == [1.0, -2.0, 3.0, 10.0]
