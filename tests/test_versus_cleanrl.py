@@ -19,12 +19,17 @@ def test_the_rounds_run_every_script_and_write_the_ratios(tmp_path):
     results = versus_cleanrl.main(versus_cleanrl.Config(cleanrl_script=str(stand_in), rounds=1,
                                                         total_timesteps=4096, output=output))
     assert results["sps"]["CleanRL ppo.py"] == [1000]
-    ours = results["sps"]["ppo.py lunarlander-fast --pipeline"] + results["sps"]["ppo.py lunarlander-fast (serial)"]
-    assert len(ours) == 2 and all(value > 0 for value in ours)
+    # ppo.py in each layout, EnvPool's included (in the dev extra)
+    assert list(results["sps"])[1:] == list(versus_cleanrl.OURS)
+    ours = [results["sps"][name][0] for name in versus_cleanrl.OURS]
+    assert all(value > 0 for value in ours)
     assert results["ratio_to_cleanrl"]["CleanRL ppo.py"] == 1.0
+    # each round's ratio is of that round's CleanRL run: 1000 SPS here
+    assert results["ratio_per_round"] == {"CleanRL ppo.py": [1.0],
+                                          **{name: [round(value / 1000, 2)] for name, value in zip(versus_cleanrl.OURS, ours)}}
     with open(output + ".json") as f:
         assert json.load(f) == results
-    assert "| CleanRL ppo.py | 1000 | 1000 | 1.00x |" in open(output + ".md").read()
+    assert "| CleanRL ppo.py | 1000 | 1000 | 1.00x | 1.00x |" in open(output + ".md").read()
 
 
 def test_a_missing_cleanrl_script_is_one_line(tmp_path):
