@@ -1,4 +1,5 @@
 import importlib
+import importlib.util
 import os
 import signal
 
@@ -29,8 +30,21 @@ def learning_seeds(config) -> list[int]:
     return seeds
 
 
+# what the dev extra installs that the tests import (module: package): a broken install fails the
+# suite in one line, never a skip
+DEV_MODULES = {"scipy": "scipy", "matplotlib": "matplotlib", "optuna": "optuna", "ray": "ray", "envpool": "envpool"}
+
+
+def missing_dev_modules() -> list[str]:
+    return [package for module, package in DEV_MODULES.items() if importlib.util.find_spec(module) is None]
+
+
 def pytest_configure(config):
     learning_seeds(config)  # bad seeds stop the run with one line before any test
+    missing = missing_dev_modules()
+    if missing:
+        raise pytest.UsageError(f"the dev extra is not installed: no {', '.join(missing)} "
+                                '(make test installs it; or pip install -e ".[dev]")')
 
 
 def pytest_generate_tests(metafunc):

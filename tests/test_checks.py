@@ -48,14 +48,30 @@ def test_each_bound_is_refused_naming_the_flag():
         "--num-envs (5) must divide --update-timesteps (12)"
 
 
-def test_bounds_that_hold_pass_and_an_option_left_off_is_not_checked():
-    args = Args()
-    checks.require_at_least_one(args, "batch_size", "num_envs")
-    checks.require_positive(args, "learning_rate", "gae_lambda")  # gae_lambda None: off
-    checks.require_unit_interval(args, "gamma", "gae_lambda")
-    checks.require_not_negative(args, "learning_rate")
-    checks.require_at_most(args, "buffer_size", "batch_size", "buffer_size")
-    checks.require_dividing(args, "update_timesteps", "num_envs")
+def passes(check, **fields) -> bool:
+    try:
+        check(Args(**fields))
+    except ValueError:
+        return False
+    return True
+
+
+def test_each_bound_holds_on_its_edge_and_an_option_left_off_is_not_checked():
+    # the edge passes, one step past it is refused: each check draws its line where its message says
+    at_least_one = lambda a: checks.require_at_least_one(a, "batch_size", "num_envs")  # noqa: E731
+    assert passes(at_least_one, num_envs=1) and not passes(at_least_one, num_envs=0)
+    positive = lambda a: checks.require_positive(a, "learning_rate", "gae_lambda")  # noqa: E731
+    assert passes(positive, learning_rate=1e-12) and not passes(positive, learning_rate=0.0)
+    assert passes(positive, gae_lambda=None) and not passes(positive, gae_lambda=0.0)  # None: the option is off
+    unit = lambda a: checks.require_unit_interval(a, "gamma", "gae_lambda")  # noqa: E731
+    assert passes(unit, gamma=0.0) and passes(unit, gamma=1.0) and not passes(unit, gamma=1.0 + 1e-9)
+    assert passes(unit, gae_lambda=None) and not passes(unit, gae_lambda=-1e-9)
+    not_negative = lambda a: checks.require_not_negative(a, "learning_rate")  # noqa: E731
+    assert passes(not_negative, learning_rate=0.0) and not passes(not_negative, learning_rate=-1e-12)
+    at_most = lambda a: checks.require_at_most(a, "buffer_size", "batch_size")  # noqa: E731
+    assert passes(at_most, batch_size=16) and not passes(at_most, batch_size=17)
+    dividing = lambda a: checks.require_dividing(a, "update_timesteps", "num_envs")  # noqa: E731
+    assert passes(dividing, num_envs=12) and passes(dividing, num_envs=3) and not passes(dividing, num_envs=5)
 
 
 def test_the_run_flags_are_checked():

@@ -240,7 +240,6 @@ def test_the_interval_is_the_95_percent_percentile_bootstrap_of_the_iqm():
     draws = np.random.default_rng(7).integers(0, len(values), size=(common.BOOTSTRAP_SAMPLES, len(values)))
     estimates = stats.trim_mean(values[draws], 0.25, axis=1)
     assert common.iqm_interval(values, seed=7) == pytest.approx(tuple(np.percentile(estimates, [2.5, 97.5])), abs=1e-12)
-    assert common.iqm_interval(values, seed=7) == common.iqm_interval(values, seed=7)  # seeded
     assert common.iqm_interval(values, seed=7) != common.iqm_interval(values, seed=8)
     reference = np.array([1.0, 2.0, -3.0, 0.0, 5.0])
     rng = np.random.default_rng(7)

@@ -93,13 +93,29 @@ def test_the_first_step_after_a_resume_stands_for_gymnasiums_autoreset():
     assert vector_env.num_envs == 2
 
 
-def test_closing_envs_that_cannot_close_politely_raises_nothing():
-    class Broken:
-        def close(self, **kwargs):
-            raise RuntimeError("its workers died")
+@pytest.mark.parametrize("interrupted", [True, False])
+def test_async_envs_whose_workers_died_close_without_an_error_and_leave_no_process(interrupted):
+    vector_env = envs.make_vector_env(Args("async", num_envs=2), make_env, "unused")
+    vector_env.reset(seed=1)
+    pids = {process.pid for process in vector_env.processes}
+    for process in vector_env.processes:  # as a Ctrl-C or a SIGKILL of the group leaves them
+        process.kill()
+        process.join()
+    envs.close_envs(vector_env, "async", interrupted)
+    assert_gone(pids)
 
-    envs.close_envs(Broken(), "async", interrupted=True)
-    envs.close_envs(Broken(), "sync", interrupted=False)
+
+def test_an_error_closing_envs_otherwise_is_not_hidden():
+    class Broken:
+        unwrapped = None  # no workers to kill
+
+        def close(self, **kwargs):
+            raise RuntimeError("the video writer failed")
+
+    with pytest.raises(RuntimeError, match="the video writer failed"):
+        envs.close_envs(Broken(), "sync", interrupted=False)
+    with pytest.raises(RuntimeError, match="the video writer failed"):  # async, but not a broken pipe
+        envs.close_envs(Broken(), "async", interrupted=True)
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "LunarLander-v3"])

@@ -15,11 +15,11 @@ import time
 import numpy as np
 import pytest
 
+import optuna
+from optuna.trial import TrialState
+
 import tune
 from helpers import ROOT, assert_gone, descendants, write_returns
-
-optuna = pytest.importorskip("optuna")
-from optuna.trial import TrialState  # noqa: E402
 
 TUNE = os.path.join(ROOT, "benchmarks", "tune.py")
 
@@ -329,7 +329,6 @@ def test_a_trial_whose_learning_rate_is_about_0_is_pruned(tmp_path):
 
 @pytest.mark.slow
 def test_a_study_runs_its_stages_on_ray(tmp_path):
-    pytest.importorskip("ray")
     study_config = config(tmp_path, study="ray", seeds=1, trials=1, backend="ray")
     assert tune.main(study_config) == 0
     (trial,) = trials(study_config)

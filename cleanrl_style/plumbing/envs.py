@@ -71,8 +71,9 @@ def close_envs(envs, vector_mode: str, interrupted: bool) -> None:
                 if process.is_alive():
                     process.kill()
         envs.close(terminate=interrupted) if vector_mode == "async" else envs.close()
-    except Exception:  # workers that died with the interrupt cannot be closed politely
-        pass
+    except (OSError, EOFError):  # async workers that died with the interrupt: their pipes are broken
+        if vector_mode != "async":
+            raise
 
 
 class StandInAutoreset:
