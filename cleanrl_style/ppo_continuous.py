@@ -271,7 +271,8 @@ def normalize_obs(obs: np.ndarray, obs_rms: RunningMeanStd) -> np.ndarray:
 class RewardScaler:
     """Divides each reward by the running std of the envs' discounted returns, as gymnasium's
     NormalizeReward does, so that the critic's targets stay near unit scale whatever the env
-    pays (BipedalWalker's -100 at a fall would otherwise dominate every value loss)."""
+    pays (LunarLander's -100 at a crash, BipedalWalker's at a fall, would otherwise dominate every
+    value loss)."""
 
     def __init__(self, num_envs: int, gamma: float):
         self.return_rms = RunningMeanStd(shape=())
