@@ -1,16 +1,19 @@
 """Tests of cleanrl_style/plumbing/checks.py: each check's refusal on a hand-built Args, and what
 passes."""
 
+import importlib
 import os
+import subprocess
 import sys
 from dataclasses import dataclass
 
 import gymnasium as gym
 import pytest
+import torch
 
 from cleanrl_style.plumbing import checks
 from cleanrl_style.plumbing.cli import RunFlags
-from helpers import COUNTING_ENV_ID
+from helpers import COUNTING_ENV_ID, ROOT
 
 
 @dataclass
@@ -83,6 +86,34 @@ def test_the_run_flags_are_checked():
     assert refusal(checks.check_run_flags, resume="R", load_model="M") == \
         "--resume continues a training run: not with --load-model"
     checks.check_run_flags(Args())
+
+
+def test_cuda_is_refused_where_torch_sees_none(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert refusal(checks.check_run_flags, cuda=True) == "--cuda: torch sees no CUDA device here; --no-cuda trains on the CPU"
+    checks.check_run_flags(Args(cuda=False))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    checks.check_run_flags(Args(cuda=True))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present: --cuda trains (the test below)")
+@pytest.mark.parametrize("script", ["ddqn", "ppo", "ppo_continuous"])
+def test_cuda_without_a_gpu_is_one_line_and_exit_2(script):
+    result = subprocess.run([sys.executable, os.path.join(ROOT, "cleanrl_style", f"{script}.py"), "--cuda"],
+                            capture_output=True, text=True)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1].endswith("--cuda: torch sees no CUDA device here; --no-cuda trains "
+                                                           "on the CPU")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here: --cuda is refused (the test above)")
+@pytest.mark.parametrize("script, objects", [("ddqn", "q_network"), ("ppo", "agent"), ("ppo_continuous", "agent")])
+def test_cuda_trains_on_the_gpu(script, objects, tmp_path):
+    module = importlib.import_module(f"cleanrl_style.{script}")
+    args, _ = module.cli(["--cuda", "--total-timesteps", "600", "--runs-dir", str(tmp_path)]
+                         + (["--update-timesteps", "300"] if script != "ddqn" else ["--learning-starts", "100"]))
+    summary = module.main(args)
+    assert all(p.device.type == "cuda" for p in summary["objects"][objects].parameters())
 
 
 def test_the_runs_folder_is_made_or_refused(tmp_path):

@@ -119,15 +119,44 @@ def td_step(ddqn, q_network, target_network, optimizer, args, compile=False) -> 
                         compile=compile)
 
 
+def test_gamma_discounts_the_bootstrapped_value_by_hand(ddqn):
+    # one transition per row: reward 1, the target network values s' at [2, 6], the online one picks action 1
+    torch.manual_seed(0)
+    q_network, target_network = ddqn.QNetwork(4, 2, 16), ddqn.QNetwork(4, 2, 16)
+    obs, actions = torch.randn(3, 4), torch.tensor([0, 1, 0])
+    rewards, next_obs, terminations = torch.ones(3), torch.randn(3, 4), torch.tensor([0.0, 0.0, 1.0])
+    with torch.no_grad():
+        q_taken = torch.stack([q_network(obs)[i, int(actions[i])] for i in range(3)])
+        online, target = q_network(next_obs), target_network(next_obs)
+    for gamma in (0.0, 0.5, 0.99):
+        args = dataclasses.replace(ddqn.Args(), gamma=gamma)
+        loss, _ = ddqn.td_loss(q_network, target_network, args, obs, actions, rewards, next_obs, terminations)
+        targets = [1.0 + gamma * (1 - float(terminations[i])) * float(target[i, int(online[i].argmax())])
+                   for i in range(3)]
+        assert loss.item() == pytest.approx(float(np.mean([(float(q) - y) ** 2 for q, y in zip(q_taken, targets)])),
+                                            rel=1e-5)
+
+
+def test_the_learning_rate_and_the_width_take_effect(ddqn, tmp_path):
+    summary = ddqn.main(short_args(ddqn, tmp_path, "--learning-rate", "0.002", "--hidden-size", "16"))
+    q_network = summary["objects"]["q_network"]
+    # the report's network: one hidden layer of that width, then a Q value per action
+    assert [layer.out_features for layer in q_network.modules() if isinstance(layer, torch.nn.Linear)] == [16, 2]
+    state, _ = read_checkpoint(summary["run_dir"], "ddqn.py")
+    assert [group["lr"] for group in state["optimizer"]["param_groups"]] == [0.002]
+    assert [p.shape[0] for p in state["q_network"].values()][:1] == [16]  # the saved network is that width too
+
+
 def test_gradient_step_descends_the_td_loss(ddqn):
     torch.manual_seed(0)
     q_network, target_network = ddqn.QNetwork(4, 2, 16), ddqn.QNetwork(4, 2, 16)
     step = td_step(ddqn, q_network, target_network, torch.optim.SGD(q_network.parameters(), lr=0.01),
                    dataclasses.replace(ddqn.Args(), gamma=0.9))
     batch = (torch.randn(8, 4), torch.randint(0, 2, (8,)), torch.randn(8), torch.randn(8, 4), torch.zeros(8))
-    with torch.no_grad():
-        targets = ddqn.td_target(batch[2], batch[4], target_network(batch[3]), 0.9, q_network(batch[3]))
-        q_taken = q_network(batch[0]).gather(1, batch[1].unsqueeze(1)).squeeze(1)
+    with torch.no_grad():  # Double DQN's target by hand: the target network's value of the online argmax
+        online, target = q_network(batch[3]), target_network(batch[3])
+        targets = torch.stack([batch[2][i] + 0.9 * target[i, int(online[i].argmax())] for i in range(8)])
+        q_taken = torch.stack([q_network(batch[0])[i, int(batch[1][i])] for i in range(8)])
     stats = step(*batch)
     torch.testing.assert_close(stats["td_loss"], torch.mean((q_taken - targets) ** 2))
     torch.testing.assert_close(stats["q_values"], q_taken.mean())

@@ -282,6 +282,27 @@ def test_the_loss_is_the_clipped_surrogate_plus_the_weighted_value_loss_minus_th
         assert stats["approx_kl"].item() == pytest.approx(0.0, abs=1e-6) and stats["clipfrac"].item() == 0.0
 
 
+def test_clip_coef_bounds_the_ratio_in_the_surrogate_by_hand(ppo):
+    # old log-probabilities about 0.3 from the agent's: each clip coefficient clips other rows; the
+    # surrogate by hand with torch.distributions.Categorical (independent of the script's log-softmax)
+    torch.manual_seed(0)
+    agent = ppo.Agent(3, 2, 8)
+    obs, actions, old_logprobs, advantages, returns = (torch.from_numpy(x) for x in
+                                                       random_batch(agent, np.random.default_rng(2), 64, 3, 2))
+    with torch.no_grad():
+        ratio = (torch.distributions.Categorical(logits=agent.actor(obs)).log_prob(actions) - old_logprobs).exp()
+        mse = ((agent.critic(obs)[:, 0] - returns) ** 2).mean()
+    found = []
+    for clip_coef in (0.05, 0.2, 0.5):
+        args = dataclasses.replace(ppo.Args(), clip_coef=clip_coef, ent_coef=0.0, vf_coef=0.5, norm_adv=False)
+        loss, stats = ppo.ppo_loss(agent, args, obs, actions, old_logprobs, advantages, returns)
+        surrogate = -torch.min(ratio * advantages, ratio.clamp(1 - clip_coef, 1 + clip_coef) * advantages).mean()
+        assert loss.item() == pytest.approx((surrogate + 0.5 * mse).item(), rel=1e-5)
+        found.append(stats["clipfrac"].item())
+        assert found[-1] == pytest.approx(((ratio - 1).abs() > clip_coef).float().mean().item())
+    assert found[0] > found[1] > found[2] >= 0  # a wider band clips fewer rows
+
+
 @pytest.mark.compiled
 @pytest.mark.slow
 @pytest.mark.parametrize("preset, minibatches, adam_steps_per_update", [("lunarlander-fast", 8, 80), ("lunarlander", 1, 30)])

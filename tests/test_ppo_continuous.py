@@ -14,6 +14,7 @@ import torch
 
 from torch.utils.tensorboard import SummaryWriter
 
+from cleanrl_style.plumbing.checkpoints import read_checkpoint
 from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
 from cleanrl_style.plumbing.gradients import GradientStep
 from helpers import (COMMON_BAD_INPUTS, CONTINUOUS_CHOICE_ENV_ID, FAILING_CONTINUOUS_ENV_ID,
@@ -66,6 +67,68 @@ def test_learned_std_starts_at_its_init_and_gets_gradients(ppo_continuous):
     logprobs, entropy, _ = agent.policy_and_value(torch.randn(4, 3), torch.randn(4, 2), 0.123)
     (logprobs.sum() + entropy.sum()).backward()
     assert agent.log_std.grad is not None and agent.log_std.grad.abs().sum() > 0
+
+
+def test_the_loss_weighs_its_terms_by_clip_coef_vf_coef_and_ent_coef(ppo_continuous):
+    # one minibatch by hand with torch.distributions (independent of the script's Gaussian): old
+    # log-probabilities about 0.3 from the agent's, so that each clip coefficient clips other rows
+    torch.manual_seed(0)
+    agent = ppo_continuous.Agent(3, 2, 8, False, 0.5)
+    generator = torch.Generator().manual_seed(1)
+    obs, actions = torch.randn(64, 3, generator=generator), torch.randn(64, 2, generator=generator)
+    advantages, returns = torch.randn(64, generator=generator), torch.randn(64, generator=generator)
+    with torch.no_grad():
+        policy = torch.distributions.Normal(agent.actor(obs), 0.4)
+        logprobs = policy.log_prob(actions).sum(-1)
+        old_logprobs = logprobs + 0.3 * torch.randn(64, generator=generator)
+        ratio = (logprobs - old_logprobs).exp()
+        entropy = policy.entropy().sum(-1).mean()
+        mse = ((agent.critic(obs)[:, 0] - returns) ** 2).mean()
+    losses = set()
+    for clip_coef, vf_coef, ent_coef in [(0.1, 0.5, 0.0), (0.3, 0.5, 0.0), (0.2, 2.0, 0.0), (0.2, 0.5, 0.5)]:
+        args = dataclasses.replace(ppo_continuous.Args(), clip_coef=clip_coef, vf_coef=vf_coef, ent_coef=ent_coef,
+                                   norm_adv=False)
+        loss, stats = ppo_continuous.ppo_loss(agent, args, obs, actions, old_logprobs, advantages, returns, 0.4)
+        surrogate = -torch.min(ratio * advantages, ratio.clamp(1 - clip_coef, 1 + clip_coef) * advantages).mean()
+        assert loss.item() == pytest.approx((surrogate + vf_coef * mse - ent_coef * entropy).item(), rel=1e-5)
+        assert stats["clipfrac"].item() == pytest.approx(((ratio - 1).abs() > clip_coef).float().mean().item())
+        losses.add(round(loss.item(), 6))
+    assert len(losses) == 4  # each coefficient moved the loss
+
+
+def test_the_std_decays_by_its_rate_at_its_frequency_in_a_run(ppo_continuous, tmp_path):
+    for rate, stds in (("0.05", [0.6, 0.55]), ("0.2", [0.6, 0.4])):
+        summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path / rate, "--action-std-decay-rate", rate))
+        logged = [event.value for event in read_events(summary["run_dir"]).Scalars("charts/action_std")]
+        assert logged == pytest.approx(stds)  # the std at the end of each 400-step rollout
+
+
+def test_the_critics_learning_rate_and_the_width_take_effect(ppo_continuous, tmp_path):
+    summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--critic-learning-rate", "0.002",
+                                                "--hidden-size", "16"))
+    agent = summary["objects"]["agent"]
+    widths = lambda network: [m.out_features for m in network.modules() if isinstance(m, torch.nn.Linear)]  # noqa: E731
+    assert widths(agent.critic) == [16, 16, 1] and widths(agent.actor) == [16, 16, 1]  # Pendulum: one action
+    state, _ = read_checkpoint(summary["run_dir"], "ppo_continuous.py")
+    assert [group["lr"] for group in state["optimizer"]["param_groups"]] == [3e-4, 0.002]
+
+
+@pytest.mark.parametrize("target_kl, steps", [(None, 12), (1e-12, 4)])
+def test_the_kl_bar_ends_an_update_after_the_epoch_that_crosses_it(ppo_continuous, target_kl, steps):
+    # 3 epochs x 4 minibatches: 12 Adam steps, or 4 when no step stays under the bar
+    torch.manual_seed(0)
+    agent = ppo_continuous.Agent(3, 2, 8, False, 0.5)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-2)
+    args = dataclasses.replace(ppo_continuous.Args(), update_epochs=3, num_minibatches=4, target_kl=target_kl)
+    generator = torch.Generator().manual_seed(0)
+    obs, actions = torch.randn(16, 3, generator=generator), torch.randn(16, 2, generator=generator)
+    with torch.no_grad():
+        logprobs, _, _ = agent.policy_and_value(obs, actions, 0.5)
+    step = GradientStep(functools.partial(ppo_continuous.ppo_loss, agent, args), agent, optimizer, args.max_grad_norm,
+                        compile=False, dynamic_batch=True)
+    ppo_continuous.update_agent(step, (obs, actions, logprobs, torch.randn(16, generator=generator),
+                                       torch.randn(16, generator=generator)), args, np.random.default_rng(0), 0.5)
+    assert int(next(iter(optimizer.state.values()))["step"]) == steps
 
 
 def test_reward_scaler_divides_by_the_std_of_discounted_returns(ppo_continuous):

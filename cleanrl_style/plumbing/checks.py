@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 
 import gymnasium as gym
+import torch
 
 from cleanrl_style.plumbing.checkpoints import flag
 
@@ -64,6 +65,8 @@ def check_run_flags(args) -> None:
         raise ValueError(f"--seed must lie in [0, 2**31), got {args.seed}")
     if args.resume and args.load_model:
         raise ValueError("--resume continues a training run: not with --load-model")
+    if args.cuda and not torch.cuda.is_available():
+        raise ValueError("--cuda: torch sees no CUDA device here; --no-cuda trains on the CPU")
 
 
 def check_script_args(args, script) -> tuple[gym.Space, gym.Space]:

@@ -27,7 +27,7 @@ class RunFlags:
     torch_deterministic: bool = True
     """set `torch.backends.cudnn.deterministic`"""
     cuda: bool = False
-    """train on CUDA when it is present (small networks train faster on the CPU)"""
+    """train on CUDA (refused where there is none; small networks train faster on the CPU)"""
     compile: bool = True
     """compile the update from the script's loss with torch.compile (the faster on the CPU here); off: eager autograd"""
     torch_threads: int = 1

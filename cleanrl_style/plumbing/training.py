@@ -51,17 +51,14 @@ STOPS = (KeyboardInterrupt, Terminated, WorkerFailed, Diverged, WriteFailed, OSE
 
 def seed_everything(args) -> torch.device:
     """Seed python, numpy and torch with args.seed, set torch's and BLAS's threads and determinism, and return
-    the device to train on (CUDA where asked and present)."""
+    the device to train on (CUDA where asked)."""
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.torch_threads)
     threadpool_limits(args.torch_threads, user_api="blas")  # numpy's acting (plumbing.numpy_nets)
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    if args.cuda and device.type == "cpu":
-        print("CUDA is not available; training on the CPU", file=sys.stderr)
-    return device
+    return torch.device("cuda" if args.cuda else "cpu")  # checks.check_run_flags refused --cuda without CUDA
 
 
 class Training:
