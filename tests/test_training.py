@@ -45,6 +45,7 @@ def test_a_run_makes_its_folder_and_seeds_everything(tmp_path):
     again = start(tmp_path / "again", seed=4)
     assert (random.random(), np.random.random(), torch.rand(1).item()) == draws
     assert os.path.basename(run.dir).startswith("CartPole-v1__toy__4__") and run.device.type == "cpu"
+    assert os.path.dirname(run.dir) == str(tmp_path) and os.path.isdir(run.dir)  # under --runs-dir
     assert torch.get_num_threads() == 1 and not run.counts_episodes
     run.writer.close()
     again.writer.close()
