@@ -503,3 +503,31 @@ def test_a_killed_learner_takes_its_collector_and_env_helper_with_it(tmp_path):
     assert_a_killed_learner_takes_its_workers("ppo_continuous", ["--env-id", "Pendulum-v1", "--update-timesteps", "400",
                                                                  "--num-envs", "2", "--vector-mode", "split"],
                                               tmp_path, workers=2)
+
+
+# --- learning ------------------------------------------------------------------------------------
+# ContinuousChoiceEnv pays 1 - |a - 0.5| at each of an episode's 5 steps, whatever its observation,
+# so the Gaussian's mean alone sets the deterministic evaluation: 5 * (1 - |mean - 0.5|). The
+# untrained actor's mean lies near its tanh's 0 (training returns of the first episodes 2.1-3.3 over
+# seeds 2-4, benchmark runs), so a policy that does not follow the surrogate's gradient evaluates
+# near 2.5; one that does brings its mean within 0.03 of 0.5 in 10k steps (evaluations 4.86-4.91),
+# and one that climbs the wrong way (the surrogate's advantages negated) ends at -1.8 to -2.4.
+# The bar, every step's mean within 0.1 of 0.5, leaves a correct run three times its slack.
+CHOICE_LEARNED_BAR = 4.5
+
+
+def learn_choice(ppo_continuous, tmp_path, seed: int) -> float:
+    summary = ppo_continuous.main(*ppo_continuous.cli(
+        ["--env-id", CONTINUOUS_CHOICE_ENV_ID, "--num-envs", "4", "--update-timesteps", "1000",
+         "--total-timesteps", "10000", "--action-std-init", "0.3", "--eval-episodes", "2", "--seed", str(seed),
+         "--checkpoint-frequency", "0", "--runs-dir", str(tmp_path)]))
+    return float(np.mean(summary["eval_returns"]))
+
+
+@pytest.mark.slow  # eager: the compiled update is the eager one (test_the_compiled_update_is_the_eager_update)
+def test_the_gaussian_policy_learns_the_best_action(ppo_continuous, tmp_path, learning_seed, monkeypatch):
+    assert learn_choice(ppo_continuous, tmp_path / "correct", learning_seed) >= CHOICE_LEARNED_BAR
+    # the bar fails a run that climbs the surrogate the wrong way
+    clipped = ppo_continuous.clipped_policy_loss
+    monkeypatch.setattr(ppo_continuous, "clipped_policy_loss", lambda ratio, advantages, clip: clipped(ratio, -advantages, clip))
+    assert learn_choice(ppo_continuous, tmp_path / "reversed", learning_seed) < CHOICE_LEARNED_BAR
