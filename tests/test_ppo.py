@@ -102,7 +102,20 @@ def test_gae_with_lambda_1_is_the_monte_carlo_advantage(ppo):
     next_values = np.concatenate([values[1:], rng.normal(size=(1, 3))])
     for bootstrap in (False, True):
         gae = ppo.gae_advantages(rewards, values, terminations, truncations, next_values, 0.9, 1.0, bootstrap)
-        mc = ppo.discounted_returns(rewards, terminations, truncations, next_values, 0.9, bootstrap) - values
+        # the Monte Carlo return of each step, summed forward by hand to its episode's end or the rollout's
+        mc = np.zeros_like(rewards)
+        for env in range(3):
+            for t in range(20):
+                total, discount = 0.0, 1.0
+                for k in range(t, 20):
+                    total += discount * rewards[k, env]
+                    if terminations[k, env]:
+                        break
+                    if truncations[k, env]:  # a cut (every env's last step is one): V(s') only where asked
+                        total += discount * 0.9 * next_values[k, env] if bootstrap else 0.0
+                        break
+                    discount *= 0.9
+                mc[t, env] = total - values[t, env]
         np.testing.assert_allclose(gae, mc)
 
 
@@ -111,7 +124,7 @@ def test_returns_and_advantages_of_a_hand_built_rollout(ppo):
     # the report's: rewards-to-go 2, 2, 3 (the end cuts the last episode with no bootstrap), normalised
     args = dataclasses.replace(ppo.Args(), gamma=0.5)
     returns, advantages = ppo.returns_and_advantages(rollout, last_values, args)
-    expected = ppo.normalize(np.array([2.0, 2.0, 3.0]))
+    expected = (np.array([2.0, 2.0, 3.0]) - 7 / 3) / (np.std([2.0, 2.0, 3.0]) + 1e-7)  # zero mean, unit std
     np.testing.assert_allclose(returns[:, 0], expected)
     np.testing.assert_allclose(advantages[:, 0], expected - 0.5)
     # GAE with lambda 1, the cut bootstrapped: A = 1 + 0.5 x 0.5 - 0.5 + 0.5 x 1.5, 2 - 0.5, 3 + 0.5 x 4 - 0.5

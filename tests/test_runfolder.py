@@ -1,12 +1,14 @@
 """Tests of cleanrl_style/plumbing/runfolder.py: the run folder's name, the summary, completed.json
 and the reader the benchmarks use, on hand-built runs."""
 
+import glob
 import json
 import os
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing import runfolder
@@ -77,17 +79,26 @@ def test_the_reader_takes_the_returns_from_the_events_and_the_seconds_from_the_s
     assert run.summary["global_step"] == 60
 
 
+def event_seconds(run_dir) -> list[float]:
+    """The returns' wall times from the file's first event, read from the raw records (not runfolder's reader)."""
+    (path,) = glob.glob(os.path.join(str(run_dir), "events.out.tfevents.*"))
+    events = list(EventFileLoader(path).Load())
+    return [event.wall_time - events[0].wall_time for event in events
+            if any(value.tag == runfolder.RETURN_TAG for value in event.summary.value)]
+
+
 def test_without_a_summary_the_reader_takes_the_events_wall_times(tmp_path):
     write_run(tmp_path, [1.0, 2.0], [10, 30])
     run = runfolder.read_run(str(tmp_path))
-    assert run.summary == {} and len(run.seconds) == 2
-    assert 0.0 <= run.seconds[0] <= run.seconds[1] < 60  # from the file's first event
+    assert run.summary == {}
+    np.testing.assert_allclose(run.seconds, event_seconds(tmp_path), atol=1e-6)
     empty = tmp_path / "empty"
     SummaryWriter(str(empty)).close()
-    assert len(runfolder.read_run(str(empty)).returns) == 0
+    run = runfolder.read_run(str(empty))  # no episode: nothing to read
+    assert run.returns.tolist() == run.steps.tolist() == run.seconds.tolist() == []
 
 
 @pytest.mark.parametrize("seconds", [None, [1.0]], ids=["none", "fewer-than-the-episodes"])
 def test_seconds_that_do_not_fit_the_episodes_are_not_used(tmp_path, seconds):
     write_run(tmp_path, [1.0, 2.0], [10, 30], {"episode_seconds": seconds})
-    assert len(runfolder.read_run(str(tmp_path)).seconds) == 2
+    np.testing.assert_allclose(runfolder.read_run(str(tmp_path)).seconds, event_seconds(tmp_path), atol=1e-6)
