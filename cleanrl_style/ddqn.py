@@ -42,7 +42,7 @@ from cleanrl_style.plumbing.logs import PhaseTimer
 from cleanrl_style.plumbing.gradients import GradientStep
 from cleanrl_style.plumbing.numpy_nets import NumpyForward, TorchForward, acting_forward
 from cleanrl_style.plumbing.processes import ReplayShared, Worker, shared_zeros
-from cleanrl_style.plumbing.training import STOPS, Training, report
+from cleanrl_style.plumbing.training import STOPS, Training, print_outcome
 
 
 @dataclass
@@ -445,7 +445,7 @@ def main(args: Args, preset: str = "") -> dict:
     target_network.load_state_dict(q_network.state_dict())
     # one fused kernel for all parameters, the fastest here (benchmarks/results/update_cost.md)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
-    run.model = lambda: dict(hidden_size=args.hidden_size, q_network=q_network.state_dict())
+    run.model_state = lambda: dict(hidden_size=args.hidden_size, q_network=q_network.state_dict())
     rb = ReplayBuffer(args.buffer_size, obs_dim, args.seed, alloc=shared_zeros if args.pipeline else np.zeros)
     global_step, gradient_steps = (restored["global_step"], restored["gradient_steps"]) if restored else (0, 0)
     if restored:
@@ -557,4 +557,4 @@ def cli(argv: list[str] | None = None) -> tuple[Args, str]:
 
 if __name__ == "__main__":
     args, preset = cli()
-    sys.exit(report(evaluate_saved_model(args) if args.load_model else main(args, preset)))
+    sys.exit(print_outcome(evaluate_saved_model(args) if args.load_model else main(args, preset)))

@@ -44,7 +44,7 @@ from cleanrl_style.plumbing.logs import PhaseTimer, explained_variance
 from cleanrl_style.plumbing.gradients import GradientStep
 from cleanrl_style.plumbing.numpy_nets import acting_forward
 from cleanrl_style.plumbing.rollouts import Pipeline, Serial, checkpoint
-from cleanrl_style.plumbing.training import STOPS, Training, report
+from cleanrl_style.plumbing.training import STOPS, Training, print_outcome
 
 
 @dataclass
@@ -462,7 +462,7 @@ def main(args: Args, preset: str = "") -> dict:
     acting_seed, minibatch_seed = np.random.SeedSequence(args.seed).spawn(2)
     minibatch_rng = np.random.default_rng(minibatch_seed)
     obs_rms = RunningMeanStd(shape=(obs_dim,)) if args.norm_obs else None  # as the last rollout acted with
-    run.model = lambda: dict(hidden_size=args.hidden_size, agent=agent.state_dict(), obs_rms=saved_statistics(obs_rms))
+    run.model_state = lambda: dict(hidden_size=args.hidden_size, agent=agent.state_dict(), obs_rms=saved_statistics(obs_rms))
     global_step = updates = 0
     num_updates = -(-args.total_timesteps // args.update_timesteps)
     if restored:
@@ -487,14 +487,14 @@ def main(args: Args, preset: str = "") -> dict:
                     group["lr"] = lr * max(1.0 - updates / num_updates, 0.0)
 
             # --- rollout: update_timesteps / num_envs vector steps with the numpy policy
-            rollout, report = source.next_rollout()
+            rollout, collected = source.next_rollout()
             dones = rollout.terminations | rollout.truncations
             step_before, global_step = global_step, episodes.add_rollout(rollout.raw_rewards, rollout.real, dones,
                                                                          rollout.ended_at, global_step)
-            timer.add("env", report["env_seconds"])
-            timer.add("act", report["act_seconds"])
+            timer.add("env", collected["env_seconds"])
+            timer.add("act", collected["act_seconds"])
             if obs_rms is not None:
-                obs_rms = running_statistics(report["state"], prefix="obs_")
+                obs_rms = running_statistics(collected["state"], prefix="obs_")
 
             # --- returns, advantages and the update: K epochs of the clipped loss
             with timer("update"):
@@ -506,7 +506,7 @@ def main(args: Args, preset: str = "") -> dict:
             # --- logging, once per update
             writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)
             run.log_sps(global_step)
-            writer.add_scalar("charts/policy_lag", updates - report["policy_version"], global_step)
+            writer.add_scalar("charts/policy_lag", updates - collected["policy_version"], global_step)
             for name, value in stats.items():
                 writer.add_scalar(f"losses/{name}", value, global_step)
             writer.add_scalar("losses/explained_variance",
@@ -518,7 +518,7 @@ def main(args: Args, preset: str = "") -> dict:
 
             # --- checkpoint: every checkpoint_frequency env steps, and at the end
             if run.checkpoint_due(step_before, global_step, at_end=global_step >= args.total_timesteps):
-                checkpoint(run, global_step, updates, agent, optimizer, rollout, report, source.acting_weights(),
+                checkpoint(run, global_step, updates, agent, optimizer, rollout, collected, source.acting_weights(),
                            minibatch_rng)
             source.publish(agent, updates)  # the rollout is read: the collector may refill it
     except STOPS as stop:
@@ -586,4 +586,4 @@ def cli(argv: list[str] | None = None) -> tuple[Args, str]:
 
 if __name__ == "__main__":
     args, preset = cli()
-    sys.exit(report(evaluate_saved_model(args) if args.load_model else main(args, preset)))
+    sys.exit(print_outcome(evaluate_saved_model(args) if args.load_model else main(args, preset)))

@@ -45,7 +45,7 @@ from cleanrl_style.plumbing.logs import PhaseTimer, explained_variance
 from cleanrl_style.plumbing.gradients import GradientStep
 from cleanrl_style.plumbing.numpy_nets import acting_forward
 from cleanrl_style.plumbing.rollouts import Pipeline, Serial, checkpoint
-from cleanrl_style.plumbing.training import STOPS, Training, report
+from cleanrl_style.plumbing.training import STOPS, Training, print_outcome
 
 
 @dataclass
@@ -493,7 +493,7 @@ def main(args: Args, preset: str = "") -> dict:
     num_updates = -(-args.total_timesteps // args.update_timesteps)
     action_std = action_std_at(0, args.action_std_init, args.action_std_decay_rate, args.action_std_min,
                                args.action_std_decay_freq)
-    run.model = lambda: dict(hidden_size=args.hidden_size, agent=agent.state_dict(), obs_rms=saved_statistics(obs_rms),
+    run.model_state = lambda: dict(hidden_size=args.hidden_size, agent=agent.state_dict(), obs_rms=saved_statistics(obs_rms),
                              learn_std=args.learn_std, action_std=action_std)
     if restored:
         run.restore({"minibatch": minibatch_rng}, agent=agent, optimizer=optimizer)
@@ -518,21 +518,21 @@ def main(args: Args, preset: str = "") -> dict:
                     group["lr"] = lr * max(1.0 - updates / num_updates, 0.0)
 
             # --- rollout: update_timesteps / num_envs vector steps with the numpy policy
-            rollout, report = source.next_rollout()
+            rollout, collected = source.next_rollout()
             dones = rollout.terminations | rollout.truncations
             step_before, global_step = global_step, episodes.add_rollout(rollout.raw_rewards, rollout.real, dones,
                                                                          rollout.ended_at, global_step)
-            timer.add("env", report["env_seconds"])
-            timer.add("act", report["act_seconds"])
+            timer.add("env", collected["env_seconds"])
+            timer.add("act", collected["act_seconds"])
             if obs_rms is not None:
-                obs_rms = running_statistics(report["state"], prefix="obs_")
+                obs_rms = running_statistics(collected["state"], prefix="obs_")
 
             # --- returns, advantages and the update: K epochs of the clipped loss
             with timer("update"):
                 returns, advantages = returns_and_advantages(rollout, rollout.last_values, args)
                 batch = tuple(x[rollout.real] for x in (rollout.obs, rollout.actions, rollout.logprobs,
                                                          advantages.astype(np.float32), returns.astype(np.float32)))
-                action_std = report["action_std"]
+                action_std = collected["action_std"]
                 stats = update_agent(step, tuple(torch.from_numpy(x).to(device) for x in batch), args, minibatch_rng,
                                      torch.tensor(action_std, dtype=torch.float32, device=device))
 
@@ -540,7 +540,7 @@ def main(args: Args, preset: str = "") -> dict:
             writer.add_scalar("charts/actor_learning_rate", optimizer.param_groups[0]["lr"], global_step)
             run.log_sps(global_step)
             writer.add_scalar("charts/action_std", agent.std(action_std).detach().mean().item(), global_step)
-            writer.add_scalar("charts/policy_lag", updates - report["policy_version"], global_step)
+            writer.add_scalar("charts/policy_lag", updates - collected["policy_version"], global_step)
             for name, value in stats.items():
                 writer.add_scalar(f"losses/{name}", value, global_step)
             writer.add_scalar("losses/explained_variance",
@@ -552,7 +552,7 @@ def main(args: Args, preset: str = "") -> dict:
 
             # --- checkpoint: every checkpoint_frequency env steps, and at the end
             if run.checkpoint_due(step_before, global_step, at_end=global_step >= args.total_timesteps):
-                checkpoint(run, global_step, updates, agent, optimizer, rollout, report, source.acting_weights(),
+                checkpoint(run, global_step, updates, agent, optimizer, rollout, collected, source.acting_weights(),
                            minibatch_rng)
             source.publish(agent, updates)  # the rollout is read: the collector may refill it
     except STOPS as stop:
@@ -625,4 +625,4 @@ def cli(argv: list[str] | None = None) -> tuple[Args, str]:
 
 if __name__ == "__main__":
     args, preset = cli()
-    sys.exit(report(evaluate_saved_model(args) if args.load_model else main(args, preset)))
+    sys.exit(print_outcome(evaluate_saved_model(args) if args.load_model else main(args, preset)))

@@ -89,7 +89,7 @@ def test_a_resume_may_change_the_budgets_and_outputs_only():
     # the refusal lists the flags that may change, of those these Args have: no --total-episodes
     assert str(error.value) == ("--learning-rate is 0.5 but the checkpoint's run has 0.1; a resumed run keeps its "
                                 "flags except --total-timesteps, --runs-dir")
-    assert checkpoints.flag("total_timesteps") == "--total-timesteps"
+    assert checkpoints.as_flag("total_timesteps") == "--total-timesteps"
 
 
 def test_random_streams_round_trip_as_plain_values():

@@ -79,20 +79,40 @@ def test_a_checkpoint_holds_the_run_and_a_resume_restores_it(tmp_path):
     assert again.random() == expected
 
 
-@pytest.mark.parametrize("error, interrupted, failure, diverged, line", [
-    (KeyboardInterrupt(), True, None, False, "interrupted at step 30; closing the run"),
-    (WorkerFailed("the collector process died (exit code -9)"), False, "the collector process died (exit code -9)", False,
-     "the collector process died (exit code -9); stopping the run at step 30"),
-    (Diverged("diverged at step 30 (loss nan)"), False, "diverged at step 30 (loss nan)", True,
+@pytest.mark.parametrize("error, stopped_by, failure, line", [
+    (KeyboardInterrupt(), training.Stop.INTERRUPTED, None, "interrupted at step 30; closing the run"),
+    (WorkerFailed("the collector process died (exit code -9)"), training.Stop.FAILED,
+     "the collector process died (exit code -9)", "the collector process died (exit code -9); stopping the run at step 30"),
+    (Diverged("diverged at step 30 (loss nan)"), training.Stop.DIVERGED, "diverged at step 30 (loss nan)",
      "diverged at step 30 (loss nan); stopping the run at step 30"),
 ], ids=["ctrl-c", "collector", "divergence"])
-def test_each_stop_ends_the_loop_in_one_line(tmp_path, capsys, error, interrupted, failure, diverged, line):
+def test_each_stop_ends_the_loop_in_one_line(tmp_path, capsys, error, stopped_by, failure, line):
     run = start(tmp_path)
-    assert isinstance(error, training.STOPS)
+    assert isinstance(error, training.STOPS) and run.stopped_by is training.Stop.NONE and not run.stopped
     run.stop(error, 30)
-    assert (run.interrupted, run.failure, run.diverged, run.stopped) == (interrupted, failure, diverged, True)
+    assert (run.stopped_by, run.failure, run.stopped) == (stopped_by, failure, True)
+    assert (run.interrupted, run.diverged, run.terminated) == (stopped_by is training.Stop.INTERRUPTED,
+                                                               stopped_by is training.Stop.DIVERGED, False)
     assert capsys.readouterr().err.strip() == line
     run.writer.close()
+
+
+def test_a_failed_write_after_a_stop_keeps_the_stop_and_adds_the_failure(tmp_path, capsys):
+    run = start(tmp_path)
+    run.stop(KeyboardInterrupt(), 5)
+    run.write_failed(5, OSError(28, "No space left on device"))
+    assert run.stopped_by is training.Stop.INTERRUPTED and run.failure.startswith("cannot write the run folder")
+    fresh = start(tmp_path / "fresh")
+    fresh.write_failed(3, OSError(28, "No space left on device"))
+    assert fresh.stopped_by is training.Stop.FAILED and fresh.stopped
+    run.writer.close(), fresh.writer.close()
+
+
+def test_a_run_can_finish_before_its_end_was_recorded(tmp_path):
+    # every attribute finish reads is set from the start: no AttributeError before end_training
+    run = start(tmp_path)
+    summary = run.finish(None, {})
+    assert (summary["global_step"], summary["sps"], summary["model_path"]) == (0, 0, None)
 
 
 def test_a_run_counting_episodes_names_the_episode_where_it_stops(tmp_path, capsys):
@@ -105,7 +125,7 @@ def test_a_run_counting_episodes_names_the_episode_where_it_stops(tmp_path, caps
 
 def test_a_finished_run_saves_its_model_and_marks_its_folder(tmp_path):
     run = start(tmp_path, save_model=True)
-    run.model = lambda: dict(hidden_size=8, agent={"w": torch.ones(2)})
+    run.model_state = lambda: dict(hidden_size=8, agent={"w": torch.ones(2)})
     run.episodes.record(3.0, 2, 40, 0.0)
     path = run.end_training(100)
     summary = run.finish(None, {"agent": "the network"}, updates=5)
@@ -133,10 +153,10 @@ def test_a_diverged_run_saves_no_model_and_is_not_marked_finished(tmp_path):
 def test_the_process_prints_its_run_and_exits_with_its_status(capsys, summary, status):
     summary = {"run_dir": "runs/R", "episodes": 3, "global_step": 40, "sps": 9, "mean_recent_return": 1.0,
                "best_recent_return": 2.0, "best_recent_return_episode": 2, "best_recent_return_step": 30, **summary}
-    assert training.report(summary) == status
+    assert training.print_outcome(summary) == status
     out = capsys.readouterr().out
     assert out.startswith("run folder: runs/R\n") and "view it with: tensorboard --logdir runs" in out
-    assert training.report({"run_dir": "runs/E", "returns": [1.0]}) == 0
+    assert training.print_outcome({"run_dir": "runs/E", "returns": [1.0]}) == 0
     assert capsys.readouterr().out == f"returns written to {os.path.join('runs/E', 'eval.json')}\n"
 
 
@@ -146,7 +166,7 @@ def test_sigterm_makes_the_next_checkpoint_due_and_that_checkpoint_ends_the_loop
     assert not run.checkpoint_due(0, 50, at_end=False)
     os.kill(os.getpid(), signal.SIGTERM)  # handled: the test process goes on
     assert run.terminating and run.checkpoint_due(0, 1, at_end=False)
-    run.model = lambda: dict(hidden_size=4, agent={"w": torch.zeros(2)})
+    run.model_state = lambda: dict(hidden_size=4, agent={"w": torch.zeros(2)})
     with pytest.raises(training.Terminated):
         run.checkpoint(37, updates=3)
     assert read_checkpoint(run.dir, "toy.py")[0]["global_step"] == 37
@@ -164,7 +184,7 @@ def test_pause_at_step_makes_a_checkpoint_due_there_that_ends_the_loop_as_sigter
     assert not run.checkpoint_due(0, 39, at_end=False)
     assert not run.checkpoint_due(39, 44, at_end=True) and not run.terminating  # the budget ends there: it finishes
     assert run.checkpoint_due(39, 44, at_end=False) and run.terminating
-    run.model = lambda: dict(hidden_size=4, agent={"w": torch.zeros(2)})
+    run.model_state = lambda: dict(hidden_size=4, agent={"w": torch.zeros(2)})
     with pytest.raises(training.Terminated):
         run.checkpoint(44, updates=3)
     run.stop(training.Terminated(), 44)

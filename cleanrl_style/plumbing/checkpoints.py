@@ -107,12 +107,12 @@ def resumed_args(args, saved: dict):
     for field in dataclasses.fields(args):
         value, before = getattr(args, field.name), saved.get(field.name, getattr(args, field.name))
         if field.name not in resumable and value != before:
-            raise ValueError(f"{flag(field.name)} is {value} but the checkpoint's run has {before}; a resumed run "
-                             f"keeps its flags except {', '.join(flag(name) for name in resumable)}")
+            raise ValueError(f"{as_flag(field.name)} is {value} but the checkpoint's run has {before}; a resumed run "
+                             f"keeps its flags except {', '.join(as_flag(name) for name in resumable)}")
     return args
 
 
-def flag(name: str) -> str:
+def as_flag(name: str) -> str:
     """An Args field's flag: total_timesteps -> --total-timesteps."""
     return "--" + name.replace("_", "-")
 

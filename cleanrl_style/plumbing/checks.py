@@ -8,47 +8,47 @@ import os
 import gymnasium as gym
 import torch
 
-from cleanrl_style.plumbing.checkpoints import flag
+from cleanrl_style.plumbing.checkpoints import as_flag
 
 
 def require_at_least_one(args, *names: str) -> None:
     for name in names:
         if getattr(args, name) < 1:
-            raise ValueError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+            raise ValueError(f"{as_flag(name)} must be at least 1, got {getattr(args, name)}")
 
 
 def require_positive(args, *names: str) -> None:
     """Each of the fields `names` is above 0 (or None, where None means the option is off)."""
     for name in names:
         if getattr(args, name) is not None and not getattr(args, name) > 0:
-            raise ValueError(f"{flag(name)} must be positive, got {getattr(args, name)}")
+            raise ValueError(f"{as_flag(name)} must be positive, got {getattr(args, name)}")
 
 
 def require_unit_interval(args, *names: str) -> None:
     """Each of the fields `names` lies in [0, 1] (or is None, the option off)."""
     for name in names:
         if getattr(args, name) is not None and not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"{flag(name)} must lie in [0, 1], got {getattr(args, name)}")
+            raise ValueError(f"{as_flag(name)} must lie in [0, 1], got {getattr(args, name)}")
 
 
 def require_at_most(args, limit: str, *names: str) -> None:
     """None of the fields `names` exceeds the field `limit`."""
     for name in names:
         if getattr(args, name) > getattr(args, limit):
-            raise ValueError(f"{flag(name)} ({getattr(args, name)}) cannot exceed {flag(limit)} ({getattr(args, limit)})")
+            raise ValueError(f"{as_flag(name)} ({getattr(args, name)}) cannot exceed {as_flag(limit)} ({getattr(args, limit)})")
 
 
 def require_dividing(args, total: str, *names: str) -> None:
     """Each of the fields `names` divides the field `total`."""
     for name in names:
         if getattr(args, total) % getattr(args, name):
-            raise ValueError(f"{flag(name)} ({getattr(args, name)}) must divide {flag(total)} ({getattr(args, total)})")
+            raise ValueError(f"{as_flag(name)} ({getattr(args, name)}) must divide {as_flag(total)} ({getattr(args, total)})")
 
 
 def require_not_negative(args, *names: str) -> None:
     """None of the fields `names` is below 0; the refusal names them all."""
     if any(getattr(args, name) < 0 for name in names):
-        flags = [flag(name) for name in names]
+        flags = [as_flag(name) for name in names]
         listed = ", ".join(flags[:-1]) + " and " + flags[-1] if len(flags) > 1 else flags[0]
         raise ValueError(f"{listed} cannot be negative")
 

@@ -99,12 +99,13 @@ def run_collector(connection, control, make_collector, agent: nn.Module, rollout
 
 
 def checkpoint(run, global_step: int, updates: int, agent: nn.Module, optimizer: torch.optim.Optimizer, rollout,
-               report: dict, acting_weights: torch.Tensor | None, minibatch_rng: np.random.Generator) -> None:
+               collected: dict, acting_weights: torch.Tensor | None, minibatch_rng: np.random.Generator) -> None:
     """All that a PPO loop needs to go on after this update: the agent, the optimizer, the weights that act
-    next (--pipeline's, one update behind), the collector's state, which envs autoreset next, the streams."""
-    collector = {name: torch.from_numpy(value) if isinstance(value, np.ndarray) else value
-                 for name, value in report["state"].items()}
-    collector["autoreset"] = (rollout.terminations[-1] | rollout.truncations[-1]).tolist()
+    next (--pipeline's, one update behind), the collector's state (`collected`: what it handed over with the
+    rollout), which envs autoreset next, the streams."""
+    collector_state = {name: torch.from_numpy(value) if isinstance(value, np.ndarray) else value
+                       for name, value in collected["state"].items()}
+    collector_state["autoreset"] = (rollout.terminations[-1] | rollout.truncations[-1]).tolist()
     run.checkpoint(global_step, updates=updates, agent=agent.state_dict(), optimizer=optimizer.state_dict(),
-                   acting_weights=acting_weights, collector=collector,
+                   acting_weights=acting_weights, collector=collector_state,
                    random_streams=random_streams({"minibatch": minibatch_rng}))

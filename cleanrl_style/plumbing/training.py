@@ -8,6 +8,7 @@ summary, the HParams metrics and completed.json."""
 from __future__ import annotations
 
 import dataclasses
+import enum
 import errno
 import os
 import random
@@ -43,6 +44,17 @@ class WriteFailed(RuntimeError):
     """A checkpoint could not be written; the message names the step and the checkpoint kept."""
 
 
+class Stop(enum.Enum):
+    """What ended a run's loop before its budget (NONE: nothing did, or nothing yet)."""
+
+    NONE = "none"
+    INTERRUPTED = "interrupted"  # Ctrl-C
+    TERMINATED = "terminated"  # SIGTERM, at the checkpoint after it
+    PAUSED = "paused"  # --pause-at-step, at its checkpoint
+    FAILED = "failed"  # a second process that died or raised, a file that could not be written
+    DIVERGED = "diverged"  # a loss or a weight that is not finite
+
+
 # what ends a training loop early, keeping what it logged: Ctrl-C, SIGTERM, a failed collector,
 # divergence, a file of the run that cannot be written (OSError: TensorBoard's writer raises its
 # own; `Training.stop` lets any other OSError through)
@@ -64,7 +76,7 @@ def seed_everything(args) -> torch.device:
 class Training:
     """One run of the script named `script` with `args`, started from `preset`. A run with an
     episode budget (DDQN's total_episodes) counts episodes as well as steps: its progress shows
-    both and it logs charts/episodic_return_by_episode. The script sets `model` to a function that
+    both and it logs charts/episodic_return_by_episode. The script sets `model_state` to a function that
     returns its model's state (save_model's keywords): --save-model writes it, and every checkpoint
     holds it. SIGTERM makes the next `checkpoint_due` true, and the checkpoint then ends the loop."""
 
@@ -86,17 +98,38 @@ class Training:
             where = f", episode {len(self.episodes.returns)}" if self.counts_episodes else ""
             print(f"resuming {self.dir} at step {self.restored['global_step']}{where}", file=sys.stderr)
         self.checkpoint_seconds: list[float] = []  # the seconds of each checkpoint
-        self.interrupted, self.terminated, self.failure, self.diverged = False, False, None, False
+        # the one stop state; `asked` is a stop that the next checkpoint carries out (SIGTERM, the pause)
+        self.stopped_by, self.asked, self.failure = Stop.NONE, Stop.NONE, None
         self.sps_logged_at = -1
-        self.model = dict
+        self.model_state = dict
+        # set by end_training, which finish reads
+        self.global_step, self.seconds, self.final_sps, self.model_path = 0, 0.0, 0, None
         # SIGTERM only asks: a second one during the checkpoint changes nothing, and the processes
         # this one forks (the collector, async envs) keep the handler and go on until they are told
-        self.terminating, self.pausing, self.sigterm = False, False, None
+        self.sigterm = None
         if threading.current_thread() is threading.main_thread():
             self.sigterm = signal.signal(signal.SIGTERM, self.ask_to_terminate)
 
     def ask_to_terminate(self, signum, frame) -> None:
-        self.terminating = True
+        self.asked = Stop.TERMINATED
+
+    @property
+    def terminating(self) -> bool:
+        """Whether the next checkpoint ends the loop (SIGTERM came, or --pause-at-step is reached)."""
+        return self.asked is not Stop.NONE
+
+    @property
+    def interrupted(self) -> bool:
+        return self.stopped_by is Stop.INTERRUPTED
+
+    @property
+    def terminated(self) -> bool:
+        """Ended at a checkpoint that a resume goes on from: SIGTERM's or the pause's."""
+        return self.stopped_by in (Stop.TERMINATED, Stop.PAUSED)
+
+    @property
+    def diverged(self) -> bool:
+        return self.stopped_by is Stop.DIVERGED
 
     def restore(self, generators: dict[str, np.random.Generator], **modules) -> None:
         """From the checkpoint: each module's state (networks, optimizers: `q_network=q_network`
@@ -108,7 +141,7 @@ class Training:
     @property
     def stopped(self) -> bool:
         """Whether a stop ended the loop before its budget (the run is then not marked finished)."""
-        return self.interrupted or self.terminated or self.failure is not None
+        return self.stopped_by is not Stop.NONE
 
     def sps(self, global_step: int) -> int:
         return int(global_step / max(time.perf_counter() - self.start_time, 1e-9))
@@ -136,7 +169,7 @@ class Training:
         budget ends there finishes instead)."""
         every = self.args.checkpoint_frequency
         if self.args.pause_at_step and global_step >= self.args.pause_at_step and not at_end:
-            self.terminating = self.pausing = True
+            self.asked = Stop.PAUSED
         return self.terminating or bool(every) and (at_end or global_step // every > step_before // every)
 
     def checkpoint(self, global_step: int, **state) -> None:
@@ -148,7 +181,7 @@ class Training:
             self.checkpoint_path = write_checkpoint(self.dir, {
                 "script": self.script, "args": dataclasses.asdict(self.args), "global_step": global_step,
                 "seconds": started - self.start_time, "episodes": self.episodes.state(),
-                "model": model(self.script, self.args.env_id, **self.model()), **state})
+                "model": model(self.script, self.args.env_id, **self.model_state()), **state})
         except OSError as error:
             raise WriteFailed(f"cannot write a checkpoint at step {global_step} ({error.strerror}); "
                               f"{self.kept()}") from None
@@ -170,12 +203,12 @@ class Training:
         """A stop (one of STOPS) ended the loop at `global_step`: say so in one line. An OSError
         other than a file that cannot be written is no stop: it is raised again."""
         if isinstance(error, KeyboardInterrupt):
-            self.interrupted = True
+            self.stopped_by = Stop.INTERRUPTED
             where = f", episode {len(self.episodes.returns)}" if self.counts_episodes else ""
             print(f"\ninterrupted at step {global_step}{where}; closing the run", file=sys.stderr)
         elif isinstance(error, Terminated):
-            self.terminated = True
-            why = "paused (--pause-at-step)" if self.pausing else "terminated (SIGTERM)"
+            self.stopped_by = self.asked
+            why = "paused (--pause-at-step)" if self.asked is Stop.PAUSED else "terminated (SIGTERM)"
             print(f"\n{why} at step {global_step}; the checkpoint is {self.checkpoint_path}; "
                   f"resume with: python cleanrl_style/{self.script} --resume {self.dir}", file=sys.stderr)
         elif isinstance(error, OSError) and error.errno not in WRITE_ERRORS:
@@ -183,7 +216,8 @@ class Training:
         elif isinstance(error, (WriteFailed, OSError)):
             self.write_failed(global_step, error)
         else:
-            self.failure, self.diverged = str(error), isinstance(error, Diverged)
+            self.failure = str(error)
+            self.stopped_by = Stop.DIVERGED if isinstance(error, Diverged) else Stop.FAILED
             print(f"\n{self.failure}; stopping the run at step {global_step}", file=sys.stderr)
 
     def write_failed(self, global_step: int, error: OSError | WriteFailed) -> None:
@@ -192,6 +226,8 @@ class Training:
         if self.failure is None:
             self.failure = str(error) if isinstance(error, WriteFailed) else (
                 f"cannot write the run folder at step {global_step} ({error.strerror}); {self.kept()}")
+            if self.stopped_by is Stop.NONE:  # a stop before it stays what ended the run (its exit status)
+                self.stopped_by = Stop.FAILED
             print(f"\n{self.failure}", file=sys.stderr)
 
     def end_training(self, global_step: int) -> str | None:
@@ -209,7 +245,7 @@ class Training:
             if self.sps_logged_at != global_step:  # once per step
                 self.writer.add_scalar("charts/SPS", self.final_sps, global_step)
             if self.model_path and not self.diverged:
-                save_model(self.model_path, self.script, self.args.env_id, **self.model())
+                save_model(self.model_path, self.script, self.args.env_id, **self.model_state())
             self.writer.flush()
         except OSError as error:
             self.write_failed(global_step, error)
@@ -243,7 +279,7 @@ class Training:
         return {**summary, "objects": objects}
 
 
-def report(summary: dict) -> int:
+def print_outcome(summary: dict) -> int:
     """Print what a run (or an evaluation of a saved model) left, and how to look at it; return the
     exit status: 0 finished, 1 failed, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM)."""
     if "returns" in summary:
