@@ -98,6 +98,14 @@ class Args(RunFlags):
     """epsilon is multiplied by this at the end of every episode"""
     double_q: bool = True
     """van Hasselt's target (online argmax, target evaluates); off: max over the target network"""
+    tau: float = 1.0
+    """at each target sync, the online network's share of the target (1: a copy, the report's; below: Polyak)"""
+    huber: bool = False
+    """Huber (smooth L1) TD loss instead of the report's MSE (beyond the report)"""
+    max_grad_norm: float | None = None
+    """clip the gradient's global norm to this (beyond the report; unset: no clip)"""
+    anneal_lr: bool = False
+    """anneal the learning rate linearly to 0 over --total-timesteps (beyond the report)"""
 
 
 CARTPOLE = Args()  # the defaults are the report's best CartPole setting
@@ -248,8 +256,20 @@ def td_loss(q_network: QNetwork, target_network: QNetwork, args: Args, obs: torc
         next_q_online = q_network(next_obs) if args.double_q else None
         targets = td_target(rewards, terminations, next_q_target, args.gamma, next_q_online)
     q_taken = q_network(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
-    loss = F.mse_loss(q_taken, targets)
+    loss = F.smooth_l1_loss(q_taken, targets) if args.huber else F.mse_loss(q_taken, targets)
     return loss, {"td_loss": loss.detach(), "q_values": q_taken.detach().mean()}
+
+
+def sync_target(target_network: QNetwork, q_network: QNetwork, tau: float) -> None:
+    """theta_target <- tau * theta + (1 - tau) * theta_target: with tau 1 a copy (the report's sync every C)."""
+    with torch.no_grad():
+        for target, online in zip(target_network.state_dict().values(), q_network.state_dict().values()):
+            target.copy_(online if tau == 1.0 else tau * online + (1.0 - tau) * target)
+
+
+def annealed_lr(learning_rate: float, global_step: int, total_timesteps: int) -> float:
+    """--anneal-lr's step size at `global_step`: linear from the learning rate down to 0 at the step budget."""
+    return learning_rate * max(1.0 - global_step / total_timesteps, 0.0)
 
 
 def steps_crossed(before: int, after: int, every: int) -> int:
@@ -365,10 +385,12 @@ def learn_beside_collector(collector: Worker, shared: ReplayShared, args: Args, 
                 rb.pos, rb.size = counters["buffer_pos"], counters["buffer_size"]
                 # the environment step at which the serial loop takes this gradient step
                 at_step = args.train_frequency * (learning_from // args.train_frequency + gradient_steps + 1)
+                if args.anneal_lr:
+                    optimizer.param_groups[0]["lr"] = annealed_lr(args.learning_rate, at_step, args.total_timesteps)
                 gradient_steps = replay_step(run, args, q_network, step, rb, gradient_steps, at_step,
                                              skip_next=2 * args.num_envs)
                 if steps_crossed(at_step - args.train_frequency, at_step, args.target_network_frequency):
-                    target_network.load_state_dict(q_network.state_dict())
+                    sync_target(target_network, q_network, args.tau)
                 shared.weights.publish(q_network, gradient_steps)
                 counters["gradient_steps"] = gradient_steps
         elif finished:
@@ -453,7 +475,7 @@ def main(args: Args, preset: str = "") -> dict:
         rb.restore(restored["replay_buffer"])
     # one optimizer step on td_loss, eager or compiled from it (--compile), the same on every device
     step = GradientStep(functools.partial(td_loss, q_network, target_network, args), q_network, optimizer,
-                        compile=args.compile, name="the gradient step")
+                        args.max_grad_norm, compile=args.compile, name="the gradient step")
     if args.pipeline:
         shared = ReplayShared(args.num_envs, q_network, rb, restored, streams=("explore", "action_space"))
         acting_network = copy.deepcopy(q_network).cpu()  # the collector never touches the learner's device
@@ -478,11 +500,14 @@ def main(args: Args, preset: str = "") -> dict:
                 with timer("update"):
                     if global_step >= args.learning_starts and rb.size >= args.batch_size:
                         for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
+                            if args.anneal_lr:
+                                optimizer.param_groups[0]["lr"] = annealed_lr(args.learning_rate, global_step,
+                                                                              args.total_timesteps)
                             gradient_steps = replay_step(run, args, q_network, step, rb, gradient_steps, global_step)
                             if device.type != "cpu":
                                 acting.q_network.sync()
                     if steps_crossed(step_before, global_step, args.target_network_frequency):
-                        target_network.load_state_dict(q_network.state_dict())
+                        sync_target(target_network, q_network, args.tau)
                 if steps_crossed(step_before, global_step, 1000):
                     run.log_timings(global_step)
 
@@ -537,8 +562,10 @@ def check(args: Args) -> tuple[int, int]:
     require_at_least_one(args, "max_episode_steps", "hidden_size", "buffer_size", "batch_size",
                          "target_network_frequency", "train_frequency")
     require_at_most(args, "buffer_size", "batch_size", "num_envs")
-    require_positive(args, "learning_rate")
+    require_positive(args, "learning_rate", "max_grad_norm")
     require_unit_interval(args, "gamma", "start_e", "end_e")
+    if not 0 < args.tau <= 1:
+        raise ValueError(f"--tau must lie in (0, 1], got {args.tau}")
     require_at_most(args, "start_e", "end_e")
     if not 0 < args.epsilon_decay <= 1:
         raise ValueError(f"--epsilon-decay must lie in (0, 1], got {args.epsilon_decay}")

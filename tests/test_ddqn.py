@@ -137,6 +137,72 @@ def test_gamma_discounts_the_bootstrapped_value_by_hand(ddqn):
                                             rel=1e-5)
 
 
+def test_the_huber_loss_is_smooth_l1_of_the_td_errors_by_hand(ddqn):
+    torch.manual_seed(0)
+    q_network, target_network = ddqn.QNetwork(4, 2, 16), ddqn.QNetwork(4, 2, 16)
+    obs, actions, next_obs = torch.randn(6, 4), torch.randint(0, 2, (6,)), torch.randn(6, 4)
+    rewards, terminations = torch.tensor([3.0, -2.0, 0.1, 0.0, 5.0, -0.4]), torch.zeros(6)
+    with torch.no_grad():
+        q_taken = [float(q_network(obs)[i, int(actions[i])]) for i in range(6)]
+        online, target = q_network(next_obs), target_network(next_obs)
+        targets = [float(rewards[i]) + 0.99 * float(target[i, int(online[i].argmax())]) for i in range(6)]
+    errors = [q - y for q, y in zip(q_taken, targets)]
+    assert any(abs(e) > 1 for e in errors) and any(abs(e) < 1 for e in errors)  # both branches of the Huber loss
+    huber = np.mean([0.5 * e * e if abs(e) < 1 else abs(e) - 0.5 for e in errors])
+    for flag, expected in ((True, huber), (False, np.mean([e * e for e in errors]))):
+        args = dataclasses.replace(ddqn.Args(), huber=flag)
+        loss, _ = ddqn.td_loss(q_network, target_network, args, obs, actions, rewards, next_obs, terminations)
+        assert loss.item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_tau_moves_the_target_that_share_of_the_way_to_the_online_network(ddqn):
+    torch.manual_seed(0)
+    q_network, target_network = ddqn.QNetwork(4, 2, 8), ddqn.QNetwork(4, 2, 8)
+    before = {k: v.clone() for k, v in target_network.state_dict().items()}
+    ddqn.sync_target(target_network, q_network, 0.25)
+    for key, value in target_network.state_dict().items():
+        torch.testing.assert_close(value, 0.25 * q_network.state_dict()[key] + 0.75 * before[key])
+    ddqn.sync_target(target_network, q_network, 1.0)  # the report's sync: a copy
+    for key, value in target_network.state_dict().items():
+        assert torch.equal(value, q_network.state_dict()[key])
+
+
+def test_a_polyak_target_lags_where_a_copied_one_matches(ddqn, tmp_path):
+    # after a run the copied target equals the online network at its last sync; a Polyak one does not
+    copied = ddqn.main(short_args(ddqn, tmp_path / "copied", "--target-network-frequency", "1"))["objects"]
+    polyak = ddqn.main(short_args(ddqn, tmp_path / "polyak", "--target-network-frequency", "1", "--tau", "0.01"))
+    polyak = polyak["objects"]
+    for objects, same in ((copied, True), (polyak, False)):
+        pairs = zip(objects["q_network"].state_dict().values(), objects["target_network"].state_dict().values())
+        assert all(torch.equal(a, b) for a, b in pairs) == same
+
+
+def test_the_learning_rate_anneals_to_0_over_the_step_budget(ddqn, tmp_path):
+    assert ddqn.annealed_lr(1e-3, 0, 1000) == 1e-3 and ddqn.annealed_lr(1e-3, 250, 1000) == pytest.approx(7.5e-4)
+    assert ddqn.annealed_lr(1e-3, 1200, 1000) == 0.0
+    # paused about halfway: the step size the last gradient step took (one every 4 env steps) is that step's share
+    summary = ddqn.main(short_args(ddqn, tmp_path, "--anneal-lr", "--learning-rate", "0.002", "--pause-at-step", "601"))
+    state, _ = read_checkpoint(summary["run_dir"], "ddqn.py")
+    last_gradient_step = state["global_step"] - state["global_step"] % 4
+    assert 600 <= last_gradient_step < 700
+    assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.002 * (1 - last_gradient_step / 1200))
+
+
+def test_the_gradient_clip_reaches_the_gradient_step(ddqn, tmp_path, monkeypatch):
+    # plumbing's GradientStep clips to the norm it is given (tests/test_gradients.py): the script gives it the flag
+    given = []
+    real = ddqn.GradientStep
+
+    def recording(loss, network, optimizer, max_grad_norm=None, **kwargs):
+        given.append(max_grad_norm)
+        return real(loss, network, optimizer, max_grad_norm, **kwargs)
+
+    monkeypatch.setattr(ddqn, "GradientStep", recording)
+    ddqn.main(short_args(ddqn, tmp_path / "clipped", "--max-grad-norm", "0.5"))
+    ddqn.main(short_args(ddqn, tmp_path / "plain"))
+    assert given == [0.5, None]
+
+
 def test_the_learning_rate_and_the_width_take_effect(ddqn, tmp_path):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--learning-rate", "0.002", "--hidden-size", "16"))
     q_network = summary["objects"]["q_network"]
@@ -469,6 +535,9 @@ BAD_INPUTS = [
     (["--end-e", "-0.1"], "--end-e must lie in [0, 1]"),
     (["--epsilon-decay", "0"], "--epsilon-decay must lie in (0, 1]"),
     (["--epsilon-decay", "1.01"], "--epsilon-decay must lie in (0, 1]"),
+    (["--tau", "0"], "--tau must lie in (0, 1], got 0.0"),
+    (["--tau", "1.5"], "--tau must lie in (0, 1], got 1.5"),
+    (["--max-grad-norm", "0"], "--max-grad-norm must be positive"),
     (["--num-envs", "0"], "--num-envs must be at least 1"),
     (["--learning-rate", "0"], "--learning-rate must be positive"),
     (["--gamma", "1.5"], "--gamma must lie in [0, 1]"),

@@ -77,6 +77,8 @@ FLAG_TESTS = {
     "end_e": {"ddqn": "test_ddqn.py::test_epsilon_decays_once_per_episode_in_the_loop"},
     "epsilon_decay": {"ddqn": "test_ddqn.py::test_epsilon_decays_once_per_episode_in_the_loop"},
     "double_q": {"ddqn": "test_ddqn.py::test_the_loop_takes_the_target_double_q_names"},
+    "tau": {"ddqn": "test_ddqn.py::test_tau_moves_the_target_that_share_of_the_way_to_the_online_network"},
+    "huber": {"ddqn": "test_ddqn.py::test_the_huber_loss_is_smooth_l1_of_the_td_errors_by_hand"},
     # --- PPO
     "update_timesteps": each("test_short_run_writes_every_tag", PPO),  # its updates counted
     "update_epochs": {"ppo": "test_ppo.py::test_an_update_takes_epochs_times_minibatches_steps_unless_the_kl_stops_it",
@@ -97,9 +99,11 @@ FLAG_TESTS = {
                  "ppo_continuous": "test_ppo_continuous.py::test_the_compiled_update_is_the_eager_update"},
     "bootstrap_truncated": {"ppo": "test_ppo.py::test_truncation_bootstraps_only_when_asked",
                             "ppo_continuous": "test_ppo_continuous.py::test_returns_and_advantages_agree_with_ppo"},
-    "max_grad_norm": {"ppo": "test_ppo.py::test_the_gradient_is_clipped_to_max_grad_norm",
+    "max_grad_norm": {"ddqn": "test_ddqn.py::test_the_gradient_clip_reaches_the_gradient_step",
+                      "ppo": "test_ppo.py::test_the_gradient_is_clipped_to_max_grad_norm",
                       "ppo_continuous": "test_ppo_continuous.py::test_learned_std_and_the_other_flags_run"},
-    "anneal_lr": {"ppo": "test_ppo.py::test_a_paused_run_resumes_as_the_uninterrupted_one",
+    "anneal_lr": {"ddqn": "test_ddqn.py::test_the_learning_rate_anneals_to_0_over_the_step_budget",
+                  "ppo": "test_ppo.py::test_a_paused_run_resumes_as_the_uninterrupted_one",
                   "ppo_continuous": "test_ppo_continuous.py::test_learned_std_and_the_other_flags_run"},  # lr halves
     "target_kl": {"ppo": "test_ppo.py::test_an_update_takes_epochs_times_minibatches_steps_unless_the_kl_stops_it",
                   "ppo_continuous": "test_ppo_continuous.py::test_the_kl_bar_ends_an_update_after_the_epoch_that_crosses_it"},
