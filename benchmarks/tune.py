@@ -20,7 +20,9 @@ cluster), and is judged by the IQM over seeds of the final evaluation return.
 - Seeds: a trial runs seeds --first-seed.. (1001 on), so that the settings it finds can be
   confirmed by reproduce.py on seeds 1-5, which tuning never saw.
 - The objective: the IQM over seeds of each run's final evaluation (--objective eval; its mean
-  over --eval-episodes deterministic episodes) or of its best 100-episode mean (best-mean). With
+  over --eval-episodes deterministic episodes) or of its best 100-episode mean (best-mean); with
+  --seed-quantile Q, the seeds' Q-quantile instead (a low one, for a setting that must hold on
+  every seed: the IQM forgives one bad seed in four). With
   several presets, each preset's IQM is normalised by its env's score range (--score-ranges,
   default: a random policy's mean return over 20 seeded episodes, measured when the study is
   made, and gymnasium's reward threshold, CleanRL's tuner's normalisation) and the mean taken.
@@ -96,6 +98,8 @@ class Config:
     """the IQM over seeds of the final evaluation return (eval) or of the best 100-episode mean (best-mean)"""
     eval_episodes: int = 10
     """deterministic episodes of each run's final policy (the eval objective needs at least one)"""
+    seed_quantile: float | None = None
+    """over a trial's seeds, their q-quantile instead of the IQM (0.25: a low quantile; 0: the worst seed)"""
     pruner: Literal["median", "hyperband", "none"] = "median"
     """Optuna's MedianPruner, HyperbandPruner, or no pruning"""
     prune_at: list[float] = field(default_factory=lambda: [0.25, 0.5, 0.75])
@@ -342,13 +346,15 @@ def run_value(run_dir: str, kind: str) -> float:
     return float(summary.get("best_recent_return", math.nan))
 
 
-def seeds_iqm(values: list[float]) -> float:
-    """The IQM over seeds; a seed without a value (no episode yet) counts as the lowest of the others
-    (or -inf alone), so that it can only pull a trial down."""
+def seeds_score(values: list[float], quantile: float | None = None) -> float:
+    """The IQM over seeds, or with `quantile` q their q-quantile (linear between order statistics; 0:
+    the worst seed); a seed without a value (no episode yet) counts as the lowest of the others (or
+    -inf alone), so that it can only pull a trial down."""
     finite = [v for v in values if math.isfinite(v)]
     if not finite:
         return -math.inf
-    return float(iqm([v if math.isfinite(v) else min(finite) for v in values]))
+    values = [v if math.isfinite(v) else min(finite) for v in values]
+    return float(iqm(values) if quantile is None else np.quantile(values, quantile))
 
 
 # --- trials --------------------------------------------------------------------------------------
@@ -456,7 +462,8 @@ def sampler_seed(seed: int, trials_so_far: int) -> int:
 
 
 # what a study keeps: continuing it with other values would compare trials that ran differently
-SETTINGS = ("presets", "seeds", "first_seed", "extra", "objective", "eval_episodes", "prune_at", "score_ranges")
+SETTINGS = ("presets", "seeds", "first_seed", "extra", "objective", "eval_episodes", "prune_at", "score_ranges",
+            "seed_quantile")
 
 
 def settings(config: Config, entries: list[str]) -> dict:
@@ -581,7 +588,7 @@ class Tuner:
         per_case = []
         for script, preset in self.cases:
             seeds = [job for job in runs.jobs if (job.script, job.preset) == (script, preset)]
-            per_case.append(seeds_iqm([run_value(self.run_dir(job), kind) for job in seeds]))
+            per_case.append(seeds_score([run_value(self.run_dir(job), kind) for job in seeds], self.config.seed_quantile))
         return combined_score(per_case, self.env_ids, self.ranges)
 
     @staticmethod
@@ -843,6 +850,8 @@ def checked(config: Config) -> tuple[list[tuple[str, str]], list[Dimension]]:
         raise ValueError(f"--prune-from takes a fraction from 0 to below 1, got {config.prune_from:g}")
     if config.prune_from > 0 and config.pruner != "median":
         raise ValueError(f"--prune-from is the median pruner's; --pruner {config.pruner} does not take it")
+    if config.seed_quantile is not None and not 0 <= config.seed_quantile <= 1:
+        raise ValueError(f"--seed-quantile must lie in [0, 1], got {config.seed_quantile}")
     if config.objective == "eval" and config.eval_episodes < 1:
         raise ValueError("--objective eval needs --eval-episodes of at least 1")
     extra = shlex.split(config.extra)

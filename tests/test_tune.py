@@ -77,6 +77,7 @@ BAD_INPUTS = [
     (dict(prune_at=[0.5, 0.25]), "--prune-at takes increasing fractions between 0 and 1"),
     (dict(extra="--num-envs 0"), "ppo.py cartpole refuses --extra='--num-envs 0' ("),
     (dict(eval_episodes=0), "--objective eval needs --eval-episodes of at least 1"),
+    (dict(seed_quantile=1.5), "--seed-quantile must lie in [0, 1], got 1.5"),
     (dict(prune_from=1.0), "--prune-from takes a fraction from 0 to below 1, got 1"),
     (dict(prune_from=0.5, pruner="hyperband"), "--prune-from is the median pruner's; --pruner hyperband does not"),
     (dict(score_ranges=["CartPole-v1=5:1"]), "--score-ranges CartPole-v1=5:1: LOW must be below HIGH"),
@@ -104,9 +105,14 @@ def test_the_command_line_refuses_a_bad_space_in_one_line(tmp_path):
 
 
 def test_a_trial_is_scored_by_the_iqm_over_seeds_normalised_per_env(tmp_path):
-    assert tune.seeds_iqm([1.0, 2.0, 3.0, 10.0]) == 2.5  # the middle two of four
-    assert tune.seeds_iqm([math.nan, 2.0, 4.0]) == pytest.approx(8 / 3)  # no episodes yet: as the lowest seed
-    assert tune.seeds_iqm([math.nan, math.nan]) == -math.inf
+    assert tune.seeds_score([1.0, 2.0, 3.0, 10.0]) == 2.5  # the middle two of four
+    assert tune.seeds_score([math.nan, 2.0, 4.0]) == pytest.approx(8 / 3)  # no episodes yet: as the lowest seed
+    assert tune.seeds_score([math.nan, math.nan]) == -math.inf
+    # a low quantile: the worst seed at 0; at 0.25 of five seeds, the second lowest (index 1 of 0-4)
+    assert tune.seeds_score([250.0, 40.0, 260.0, 255.0, 230.0], 0.0) == 40.0
+    assert tune.seeds_score([250.0, 40.0, 260.0, 255.0, 230.0], 0.25) == 230.0
+    assert tune.seeds_score([10.0, 20.0], 0.5) == 15.0  # linear between order statistics
+    assert tune.seeds_score([math.nan, 5.0, 7.0], 0.0) == 5.0
     assert tune.combined_score([120.0], ["LunarLander-v3"], {}) == 120.0  # one env: its own units
     ranges = {"CartPole-v1": (0.0, 500.0), "LunarLander-v3": (-200.0, 200.0)}
     assert tune.combined_score([250.0, 100.0], ["CartPole-v1", "LunarLander-v3"], ranges) == (0.5 + 0.75) / 2
