@@ -308,9 +308,10 @@ CLAIMS = [
 
 def judge(claims: list[Claim], runs: dict[tuple[str, str], list[Run]]) -> list[dict]:
     """One row per claim: verdict and why, or 'not run' where a preset it needs is missing. A
-    sequential claim is decided at its last whole block of seeds (look k uses seeds 1 to 5k of each
-    setting) at look_tail's level; still inconclusive before its last look, its row's `wants` names
-    the seeds of the next block for each of its presets. Any other claim reads the first block."""
+    sequential claim is looked at block by block (look k uses seeds 1 to 5k of each setting) at
+    look_tail's level, and its verdict is that of the first look that decides; still inconclusive at
+    its last whole block, before its last look, its row's `wants` names the seeds of the next block
+    for each of its presets. Any other claim reads the first block."""
     rows = []
     for claim in claims:
         needed = [(claim.script, claim.preset)] + ([(claim.script, claim.best)] if claim.best else [])
@@ -320,10 +321,15 @@ def judge(claims: list[Claim], runs: dict[tuple[str, str], list[Run]]) -> list[d
             verdict, why = "not run", f"no finished runs of {', '.join(missing)} yet"
         elif getattr(claim.decide, "sequential", False):
             looks = most_seeds(claim.script) // BLOCK
-            look = max(1, min(looks, min(len(runs[key]) for key in needed) // BLOCK))
-            seeds = look * BLOCK
-            best = runs[(claim.script, claim.best)][:seeds] if claim.best else None
-            verdict, why = claim.decide(runs[(claim.script, claim.preset)][:seeds], best, look_tail(claim.script))
+            available = max(1, min(looks, min(len(runs[key]) for key in needed) // BLOCK))
+            # look after look: the first that decides is the verdict (a later block, run for another claim
+            # on the same settings, does not re-decide it)
+            for look in range(1, available + 1):
+                seeds = look * BLOCK
+                best = runs[(claim.script, claim.best)][:seeds] if claim.best else None
+                verdict, why = claim.decide(runs[(claim.script, claim.preset)][:seeds], best, look_tail(claim.script))
+                if verdict != "inconclusive":
+                    break
             why += f" [look {look} of {looks}]"
             if verdict == "inconclusive" and look < looks:
                 wants = {f"{s}:{p}": (seeds + 1, seeds + BLOCK) for s, p in needed}

@@ -176,6 +176,10 @@ def test_a_sequential_claim_reads_whole_blocks_and_asks_for_the_next():
     runs = cartpole_runs([300, 320, 340, 360, 380] + [500] * 5, [310, 330, 350, 370, 390] + [0] * 5)
     (row,) = claims.judge([claim], runs)
     assert row["verdict"] == "reproduced" and "[look 2 of 4]" in row["why"] and row["wants"] == {}
+    # decided at look 1, it stays decided: seeds 6-10, run for another claim on these settings, do not re-decide it
+    runs = cartpole_runs([300, 320, 340, 360, 380] + [0] * 5, [10, 20, 30, 40, 50] + [900] * 5)
+    (row,) = claims.judge([claim], runs)
+    assert row["verdict"] == "reproduced" and "[look 1 of 4]" in row["why"] and "seeds 5 and 5" in row["why"]
     # the last look: no more seeds, and the reason why it stays open
     levels = list(np.tile([300.0, 320.0, 340.0, 360.0, 380.0], 4))
     (row,) = claims.judge([claim], cartpole_runs(levels, [level + 10 for level in levels]))
