@@ -346,6 +346,12 @@ def run_value(run_dir: str, kind: str) -> float:
     return float(summary.get("best_recent_return", math.nan))
 
 
+def seed_statistic(quantile: float | None) -> str:
+    """How a trial's seeds make its value, in words."""
+    return "the IQM over seeds" if quantile is None else "the worst seed" if quantile == 0 else \
+        f"the seeds' {quantile:g}-quantile"
+
+
 def seeds_score(values: list[float], quantile: float | None = None) -> float:
     """The IQM over seeds, or with `quantile` q their q-quantile (linear between order statistics; 0:
     the worst seed); a seed without a value (no episode yet) counts as the lowest of the others (or
@@ -722,7 +728,8 @@ def write_report(config: Config, study, cases: list[tuple[str, str]],
               f"{counts[TrialState.FAIL]} failed, {counts[TrialState.RUNNING]} running; every trial in "
               f"[`table.md`](table.md). Tuned for {hours:.2f} h of wall time in {invocations} invocations.", "",
               f"Presets {', '.join(kept.get('presets', config.presets))}, {kept.get('seeds', config.seeds)} seeds a trial "
-              f"from {kept.get('first_seed', config.first_seed)}, objective {config.objective}, extra flags "
+              f"from {kept.get('first_seed', config.first_seed)}, objective {config.objective} "
+              f"({seed_statistic(kept.get('seed_quantile', config.seed_quantile))}), extra flags "
               f"`{kept.get('extra', config.extra)}`, pruned at {kept.get('prune_at', config.prune_at)} of the steps; "
               f"the space:", ""] + [f"- `{entry}`" for entry in kept.get("space", [])] + [""]
     report += ["Pruners, by trial: " + "; ".join(f"{label}: {spans}" for label, spans in pruners_by_trial(trials)) + ".", ""]

@@ -113,6 +113,8 @@ def test_a_trial_is_scored_by_the_iqm_over_seeds_normalised_per_env(tmp_path):
     assert tune.seeds_score([250.0, 40.0, 260.0, 255.0, 230.0], 0.25) == 230.0
     assert tune.seeds_score([10.0, 20.0], 0.5) == 15.0  # linear between order statistics
     assert tune.seeds_score([math.nan, 5.0, 7.0], 0.0) == 5.0
+    assert [tune.seed_statistic(q) for q in (None, 0.0, 0.25)] == ["the IQM over seeds", "the worst seed",
+                                                                   "the seeds' 0.25-quantile"]
     assert tune.combined_score([120.0], ["LunarLander-v3"], {}) == 120.0  # one env: its own units
     ranges = {"CartPole-v1": (0.0, 500.0), "LunarLander-v3": (-200.0, 200.0)}
     assert tune.combined_score([250.0, 100.0], ["CartPole-v1", "LunarLander-v3"], ranges) == (0.5 + 0.75) / 2
