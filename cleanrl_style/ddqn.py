@@ -385,8 +385,6 @@ def learn_beside_collector(collector: Worker, shared: ReplayShared, args: Args, 
                 rb.pos, rb.size = counters["buffer_pos"], counters["buffer_size"]
                 # the environment step at which the serial loop takes this gradient step
                 at_step = args.train_frequency * (learning_from // args.train_frequency + gradient_steps + 1)
-                if args.anneal_lr:
-                    optimizer.param_groups[0]["lr"] = annealed_lr(args.learning_rate, at_step, args.total_timesteps)
                 gradient_steps = replay_step(run, args, q_network, step, rb, gradient_steps, at_step,
                                              skip_next=2 * args.num_envs)
                 if steps_crossed(at_step - args.train_frequency, at_step, args.target_network_frequency):
@@ -446,6 +444,8 @@ def replay_step(run: Training, args: Args, q_network: QNetwork, step: GradientSt
     """The `gradient_steps`+1-th gradient step (`step`: plumbing.gradients, eager or compiled), on a replay
     batch, at env step `global_step`; every 100th logs the TD loss and the mean Q(s, a), and stops the run
     where either diverged. Return the gradient steps taken."""
+    if args.anneal_lr:
+        step.optimizer.param_groups[0]["lr"] = annealed_lr(args.learning_rate, global_step, args.total_timesteps)
     stats = step(*(torch.from_numpy(x).to(run.device) for x in rb.sample(args.batch_size, skip_next)))
     if (gradient_steps := gradient_steps + 1) % 100 == 0:
         td_loss, q_values = stats["td_loss"].item(), stats["q_values"].item()
@@ -500,9 +500,6 @@ def main(args: Args, preset: str = "") -> dict:
                 with timer("update"):
                     if global_step >= args.learning_starts and rb.size >= args.batch_size:
                         for _ in range(steps_crossed(step_before, global_step, args.train_frequency)):
-                            if args.anneal_lr:
-                                optimizer.param_groups[0]["lr"] = annealed_lr(args.learning_rate, global_step,
-                                                                              args.total_timesteps)
                             gradient_steps = replay_step(run, args, q_network, step, rb, gradient_steps, global_step)
                             if device.type != "cpu":
                                 acting.q_network.sync()
