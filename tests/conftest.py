@@ -55,11 +55,12 @@ def pytest_generate_tests(metafunc):
 
 @pytest.fixture(autouse=True)
 def sigterm_handler_kept():
-    """A run in this process installs its SIGTERM handler and puts the one before back at its end;
+    """A run in this process installs its SIGTERM and SIGINT handlers and puts the ones before back at its end;
     one that a test leaves unfinished must not keep it for the tests after."""
-    before = signal.getsignal(signal.SIGTERM)
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     yield
-    signal.signal(signal.SIGTERM, before)
+    signal.signal(signal.SIGTERM, before[0])
+    signal.signal(signal.SIGINT, before[1])
 
 
 @pytest.fixture(autouse=True)

@@ -386,6 +386,7 @@ def interrupt_run(name: str, argv: list[str], runs_dir):
     (exit status, stdout, stderr, run folder). Every process it started must be gone by then."""
     process, seen = start_run(name, argv, runs_dir)
     children = descendants(process.pid)
+    assert process.poll() is None, f"the run ended before the Ctrl-C: {''.join(seen)}{process.stderr.read()}"
     process.send_signal(signal.SIGINT)
     result = finish_run(process, seen, runs_dir)
     assert_gone(children)

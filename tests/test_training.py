@@ -7,6 +7,7 @@ import json
 import os
 import random
 import signal
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -177,6 +178,23 @@ def test_sigterm_makes_the_next_checkpoint_due_and_that_checkpoint_ends_the_loop
     assert signal.getsignal(signal.SIGTERM) == before  # the run's handler goes with the run
     summary = run.finish(None, {})
     assert summary["terminated"] and not os.path.exists(os.path.join(run.dir, "completed.json"))
+
+
+def test_a_ctrl_c_that_library_code_swallowed_ends_the_loop_at_the_next_checkpoint_due(tmp_path):
+    before = signal.getsignal(signal.SIGINT)
+    run = start(tmp_path, checkpoint_frequency=0)
+    assert not run.checkpoint_due(0, 50, at_end=False)
+    try:  # as torch's C++ code does with an exception raised in the Python it calls
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(1)  # the handler runs here, in the main thread
+    except KeyboardInterrupt:
+        pass
+    else:
+        pytest.fail("Ctrl-C raised no KeyboardInterrupt")
+    with pytest.raises(KeyboardInterrupt):
+        run.checkpoint_due(50, 51, at_end=False)
+    run.end_training(51)
+    assert signal.getsignal(signal.SIGINT) is before  # the run's handler goes with the run
 
 
 def test_pause_at_step_makes_a_checkpoint_due_there_that_ends_the_loop_as_sigterm_does(tmp_path, capsys):

@@ -78,7 +78,8 @@ class Training:
     episode budget (DDQN's total_episodes) counts episodes as well as steps: its progress shows
     both and it logs charts/episodic_return_by_episode. The script sets `model_state` to a function that
     returns its model's state (save_model's keywords): --save-model writes it, and every checkpoint
-    holds it. SIGTERM makes the next `checkpoint_due` true, and the checkpoint then ends the loop."""
+    holds it. SIGTERM makes the next `checkpoint_due` true, and the checkpoint then ends the loop; a
+    Ctrl-C that did not end it (see ask_to_interrupt) ends it at the next `checkpoint_due`."""
 
     def __init__(self, script: str, args, preset: str = ""):
         self.script, self.args = script, args
@@ -106,12 +107,22 @@ class Training:
         self.global_step, self.seconds, self.final_sps, self.model_path = 0, 0.0, 0, None
         # SIGTERM only asks: a second one during the checkpoint changes nothing, and the processes
         # this one forks (the collector, async envs) keep the handler and go on until they are told
-        self.sigterm = None
+        self.sigterm = self.sigint = None
+        self.ctrl_c = False  # Ctrl-C came: KeyboardInterrupt was raised (see ask_to_interrupt)
         if threading.current_thread() is threading.main_thread():
             self.sigterm = signal.signal(signal.SIGTERM, self.ask_to_terminate)
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where Ctrl-C is ignored
+                self.sigint = signal.signal(signal.SIGINT, self.ask_to_interrupt)
 
     def ask_to_terminate(self, signum, frame) -> None:
         self.asked = Stop.TERMINATED
+
+    def ask_to_interrupt(self, signum, frame) -> None:
+        """Ctrl-C raises KeyboardInterrupt where the loop is, as by default, and is remembered: where
+        library code catches it unseen (torch's compiled code calls back into Python from C++), the
+        next `checkpoint_due` raises it again, so that a Ctrl-C is never lost."""
+        self.ctrl_c = True
+        raise KeyboardInterrupt
 
     @property
     def terminating(self) -> bool:
@@ -168,6 +179,8 @@ class Training:
         SIGTERM came or --pause-at-step is reached (with --checkpoint-frequency 0 too; a run whose
         budget ends there finishes instead)."""
         every = self.args.checkpoint_frequency
+        if self.ctrl_c:
+            raise KeyboardInterrupt
         if self.args.pause_at_step and global_step >= self.args.pause_at_step and not at_end:
             self.asked = Stop.PAUSED
         return self.terminating or bool(every) and (at_end or global_step // every > step_before // every)
@@ -251,6 +264,8 @@ class Training:
             self.write_failed(global_step, error)
         if self.sigterm is not None:
             signal.signal(signal.SIGTERM, self.sigterm)
+        if self.sigint is not None:
+            signal.signal(signal.SIGINT, self.sigint)
         return self.model_path
 
     def evaluate(self, act, kind: str) -> list[float] | None:
