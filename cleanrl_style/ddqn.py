@@ -458,7 +458,7 @@ def replay_step(run: Training, args: Args, q_network: QNetwork, step: GradientSt
 def main(args: Args, preset: str = "") -> dict:
     """Train; return the run's summary (plumbing.runfolder.run_summary), the networks and memory under "objects"."""
     obs_dim, n_actions = check(args)
-    run = Training(SCRIPT.name, args, preset)
+    run = Training.start(SCRIPT.name, args, preset)
     device, restored, episodes, timer, writer = run.device, run.restored, run.episodes, run.timer, run.writer
 
     # --- set-up: the networks, the replay memory, and the envs (in the collector process with --pipeline)

@@ -476,7 +476,7 @@ class Collector:
 def main(args: Args, preset: str = "") -> dict:
     """Train; return the run's summary (plumbing.runfolder.run_summary), the agent under "objects"."""
     obs_dim, action_dim = check(args)
-    run = Training(SCRIPT.name, args, preset)
+    run = Training.start(SCRIPT.name, args, preset)
     device, restored, episodes, timer, writer = run.device, run.restored, run.episodes, run.timer, run.writer
 
     # --- set-up: the agent, and the source of rollouts (the envs, the numpy policy, the storage)

@@ -37,7 +37,7 @@ class EpisodeArgs(Args):
 
 def start(tmp_path, **fields) -> training.Training:
     fields = {"runs_dir": str(tmp_path), "exp_name": "toy", **fields}
-    return training.Training("toy.py", (EpisodeArgs if "total_episodes" in fields else Args)(**fields), preset="small")
+    return training.Training.start("toy.py", (EpisodeArgs if "total_episodes" in fields else Args)(**fields), preset="small")
 
 
 def test_a_run_makes_its_folder_and_seeds_everything(tmp_path):
@@ -47,10 +47,26 @@ def test_a_run_makes_its_folder_and_seeds_everything(tmp_path):
     assert (random.random(), np.random.random(), torch.rand(1).item()) == draws
     assert os.path.basename(run.dir).startswith("CartPole-v1__toy__4__") and run.device.type == "cpu"
     assert os.path.dirname(run.dir) == str(tmp_path) and os.path.isdir(run.dir)  # under --runs-dir
-    assert torch.get_num_threads() == 1 and not run.counts_episodes
+    assert torch.get_num_threads() == 1 and not run.log.counts_episodes
     run.writer.close()
     again.writer.close()
     assert "hyperparameters/text_summary" in read_events(run.dir).Tags()["tensors"]
+
+
+def test_making_a_run_changes_nothing_outside_it_until_it_starts(tmp_path):
+    handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    torch.set_num_threads(2)
+    random.seed(0)
+    draw = random.random()
+    run = training.Training("toy.py", Args(runs_dir=str(tmp_path), exp_name="toy", seed=4))
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == handlers
+    assert torch.get_num_threads() == 2 and random.random() != draw  # not reseeded
+    run.writer.close()
+    started = training.Training.start("toy.py", Args(runs_dir=str(tmp_path / "b"), exp_name="toy", seed=4))
+    assert signal.getsignal(signal.SIGTERM) == started.stops.ask_to_terminate and torch.get_num_threads() == 1
+    started.end_training(0)
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == handlers
+    started.writer.close()
 
 
 def test_checkpoints_fall_due_every_so_many_steps_and_at_the_end(tmp_path):
@@ -71,7 +87,7 @@ def test_a_checkpoint_holds_the_run_and_a_resume_restores_it(tmp_path):
     assert (state["global_step"], state["updates"], state["args"]["checkpoint_frequency"]) == (12, 2, 10)
     assert state["episodes"]["returns"] == [5.0] and run.checkpoint_path == os.path.join(run.dir, "checkpoint.pt")
     expected = generator.random()
-    resumed = training.Training("toy.py", Args(runs_dir=str(tmp_path), exp_name="toy", checkpoint_frequency=10,
+    resumed = training.Training.start("toy.py", Args(runs_dir=str(tmp_path), exp_name="toy", checkpoint_frequency=10,
                                                total_timesteps=200, resume=run.dir))
     assert resumed.dir == run.dir and resumed.restored["global_step"] == 12 and resumed.episodes.returns == [5.0]
     other, again = nn.Linear(2, 1), np.random.default_rng(99)
@@ -89,10 +105,10 @@ def test_a_checkpoint_holds_the_run_and_a_resume_restores_it(tmp_path):
 ], ids=["ctrl-c", "collector", "divergence"])
 def test_each_stop_ends_the_loop_in_one_line(tmp_path, capsys, error, stopped_by, failure, line):
     run = start(tmp_path)
-    assert isinstance(error, training.STOPS) and run.stopped_by is training.Stop.NONE and not run.stopped
+    assert isinstance(error, training.STOPS) and run.stops.stopped_by is training.Stop.NONE and not run.stopped
     run.stop(error, 30)
-    assert (run.stopped_by, run.failure, run.stopped) == (stopped_by, failure, True)
-    assert (run.interrupted, run.diverged, run.terminated) == (stopped_by is training.Stop.INTERRUPTED,
+    assert (run.stops.stopped_by, run.stops.failure, run.stopped) == (stopped_by, failure, True)
+    assert (run.interrupted, run.stops.diverged, run.stops.terminated) == (stopped_by is training.Stop.INTERRUPTED,
                                                                stopped_by is training.Stop.DIVERGED, False)
     assert capsys.readouterr().err.strip() == line
     run.writer.close()
@@ -102,10 +118,10 @@ def test_a_failed_write_after_a_stop_keeps_the_stop_and_adds_the_failure(tmp_pat
     run = start(tmp_path)
     run.stop(KeyboardInterrupt(), 5)
     run.write_failed(5, OSError(28, "No space left on device"))
-    assert run.stopped_by is training.Stop.INTERRUPTED and run.failure.startswith("cannot write the run folder")
+    assert run.stops.stopped_by is training.Stop.INTERRUPTED and run.stops.failure.startswith("cannot write the run folder")
     fresh = start(tmp_path / "fresh")
     fresh.write_failed(3, OSError(28, "No space left on device"))
-    assert fresh.stopped_by is training.Stop.FAILED and fresh.stopped
+    assert fresh.stops.stopped_by is training.Stop.FAILED and fresh.stopped
     run.writer.close(), fresh.writer.close()
 
 
@@ -120,7 +136,7 @@ def test_a_run_counting_episodes_names_the_episode_where_it_stops(tmp_path, caps
     run = start(tmp_path, total_episodes=10)
     run.episodes.record(1.0, 1, 1, 0.0)
     run.stop(KeyboardInterrupt(), 7)
-    assert run.counts_episodes and capsys.readouterr().err.strip() == "interrupted at step 7, episode 1; closing the run"
+    assert run.log.counts_episodes and capsys.readouterr().err.strip() == "interrupted at step 7, episode 1; closing the run"
     run.writer.close()
 
 
@@ -166,7 +182,7 @@ def test_sigterm_makes_the_next_checkpoint_due_and_that_checkpoint_ends_the_loop
     run = start(tmp_path, checkpoint_frequency=0)  # no checkpoints otherwise
     assert not run.checkpoint_due(0, 50, at_end=False)
     os.kill(os.getpid(), signal.SIGTERM)  # handled: the test process goes on
-    assert run.terminating and run.checkpoint_due(0, 1, at_end=False)
+    assert run.stops.terminating and run.checkpoint_due(0, 1, at_end=False)
     run.model_state = lambda: dict(hidden_size=4, agent={"w": torch.zeros(2)})
     with pytest.raises(training.Terminated):
         run.checkpoint(37, updates=3)
@@ -200,8 +216,8 @@ def test_a_ctrl_c_that_library_code_swallowed_ends_the_loop_at_the_next_checkpoi
 def test_pause_at_step_makes_a_checkpoint_due_there_that_ends_the_loop_as_sigterm_does(tmp_path, capsys):
     run = start(tmp_path, checkpoint_frequency=0, pause_at_step=40)
     assert not run.checkpoint_due(0, 39, at_end=False)
-    assert not run.checkpoint_due(39, 44, at_end=True) and not run.terminating  # the budget ends there: it finishes
-    assert run.checkpoint_due(39, 44, at_end=False) and run.terminating
+    assert not run.checkpoint_due(39, 44, at_end=True) and not run.stops.terminating  # the budget ends there: it finishes
+    assert run.checkpoint_due(39, 44, at_end=False) and run.stops.terminating
     run.model_state = lambda: dict(hidden_size=4, agent={"w": torch.zeros(2)})
     with pytest.raises(training.Terminated):
         run.checkpoint(44, updates=3)
@@ -254,8 +270,8 @@ def test_a_checkpoint_that_cannot_be_written_names_the_one_kept(tmp_path, monkey
 def test_an_unwritable_run_folder_is_a_failure_and_any_other_os_error_is_raised(tmp_path, capsys, monkeypatch):
     run = start(tmp_path, save_model=True)
     run.stop(OSError(errno.EDQUOT, os.strerror(errno.EDQUOT)), 8)
-    assert run.failure == "cannot write the run folder at step 8 (Disk quota exceeded); no checkpoint was written"
-    assert capsys.readouterr().err.strip() == run.failure
+    assert run.stops.failure == "cannot write the run folder at step 8 (Disk quota exceeded); no checkpoint was written"
+    assert capsys.readouterr().err.strip() == run.stops.failure
     other = start(tmp_path / "other")
     with pytest.raises(FileNotFoundError):
         other.stop(FileNotFoundError(errno.ENOENT, "No such file or directory"), 8)
@@ -267,7 +283,7 @@ def test_an_unwritable_run_folder_is_a_failure_and_any_other_os_error_is_raised(
     again = start(tmp_path / "again", save_model=True)
     monkeypatch.setattr(training, "save_model", failing_save)
     again.end_training(9)  # the model cannot be written: one line, no traceback
-    assert again.failure.startswith("cannot write the run folder at step 9 (Input/output error)")
-    assert again.finish(None, {})["failure"] == again.failure
+    assert again.stops.failure.startswith("cannot write the run folder at step 9 (Input/output error)")
+    assert again.finish(None, {})["failure"] == again.stops.failure
     assert not os.path.exists(os.path.join(again.dir, "completed.json"))
     run.writer.close()
