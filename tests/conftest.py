@@ -4,11 +4,18 @@ import os
 import signal
 
 import pytest
+import torch._dynamo.config  # noqa: F401 - read before the line below, so that this process compiles where a test asks
 
 from cleanrl_style.plumbing.gradients import GradientStep
 from helpers import register_test_envs
 
 DEFAULT_LEARNING_SEEDS = "1"
+# The scripts and sweeps that a test starts as processes take their default update, but not
+# compiled by inductor (TORCH_COMPILE_DISABLE: torch.func's gradient of the same loss, run as
+# written): they are about what a process does (signals, checkpoints, resumes, sweeps), and a
+# compile costs each about 4 s. The tests of the compiled update compare it with the eager one in
+# this process; those that start a compiled process ask for it (the fixture compiled_processes).
+os.environ["TORCH_COMPILE_DISABLE"] = "1"
 
 
 def pytest_addoption(parser):
@@ -51,6 +58,12 @@ def pytest_generate_tests(metafunc):
     if "learning_seed" in metafunc.fixturenames:
         seeds = learning_seeds(metafunc.config)
         metafunc.parametrize("learning_seed", seeds, ids=[f"seed-{seed}" for seed in seeds])
+
+
+@pytest.fixture
+def compiled_processes(monkeypatch):
+    """The processes this test starts compile their update with inductor, as a user's run does."""
+    monkeypatch.delenv("TORCH_COMPILE_DISABLE")
 
 
 @pytest.fixture(autouse=True)

@@ -97,6 +97,7 @@ def test_cuda_is_refused_where_torch_sees_none(monkeypatch):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present: --cuda trains (the test below)")
+@pytest.mark.slow  # a process of its own, which imports torch
 @pytest.mark.parametrize("script", ["ddqn", "ppo", "ppo_continuous"])
 def test_cuda_without_a_gpu_is_one_line_and_exit_2(script):
     result = subprocess.run([sys.executable, os.path.join(ROOT, "cleanrl_style", f"{script}.py"), "--cuda"],

@@ -3,6 +3,8 @@
 import subprocess
 import sys
 
+import pytest
+
 import conftest
 from helpers import ROOT
 
@@ -13,6 +15,7 @@ def test_every_dev_module_is_installed_and_a_missing_one_is_named(monkeypatch):
     assert conftest.missing_dev_modules() == ["no-such-package"]
 
 
+@pytest.mark.slow  # a process of its own, which imports torch
 def test_the_suite_stops_in_one_line_without_the_dev_extra():
     # optuna hidden from a pytest run of one test file: it stops before collecting anything
     hide = f"import importlib.util, sys; real = importlib.util.find_spec; importlib.util.find_spec = " \

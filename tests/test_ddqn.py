@@ -821,6 +821,7 @@ def test_an_env_that_raises_in_the_collector_stops_the_run(ddqn, tmp_path, capsy
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("compiled_processes")  # the default update, compiled: a Ctrl-C while it compiles
 def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
     before = shared_memory_entries()
     returncode, out, err, run_dir = interrupt_run(

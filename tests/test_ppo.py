@@ -775,6 +775,7 @@ def test_an_env_that_raises_in_the_collector_stops_the_run(ppo, tmp_path, capsys
 
 @pytest.mark.slow
 @pytest.mark.parametrize("vector_mode", ["sync", "async"])
+@pytest.mark.usefixtures("compiled_processes")  # the default update, compiled: a Ctrl-C while it compiles
 def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path, vector_mode):
     before = shared_memory_entries()
     returncode, out, err, run_dir = interrupt_run(

@@ -452,6 +452,7 @@ def test_ctrl_c_keeps_the_log(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("compiled_processes")  # the default update, compiled: a Ctrl-C while it compiles
 def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
     before = shared_memory_entries()
     returncode, _, err, run_dir = interrupt_run("ppo_continuous", ["--env-id", "Pendulum-v1", "--pipeline",

@@ -32,6 +32,7 @@ def test_the_rounds_run_every_script_and_write_the_ratios(tmp_path):
     assert "| CleanRL ppo.py | 1000 | 1000 | 1.00x | 1.00x |" in open(output + ".md").read()
 
 
+@pytest.mark.slow  # a process of its own, which imports torch
 def test_a_missing_cleanrl_script_is_one_line(tmp_path):
     result = subprocess.run([sys.executable, versus_cleanrl.__file__, "--cleanrl-script", str(tmp_path / "nope.py")],
                             capture_output=True, text=True)

@@ -9,6 +9,7 @@ import wall_time
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("compiled_processes")  # it times the compile
 def test_a_tiny_case_runs_every_variant_and_writes_the_table(tmp_path):
     output = str(tmp_path / "wall_time")
     rows = wall_time.main(wall_time.Config(cases=["ddqn:cartpole --total-timesteps 200"], commit="HEAD",
@@ -23,6 +24,7 @@ def test_a_tiny_case_runs_every_variant_and_writes_the_table(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("compiled_processes")
 def test_the_cold_compile_mode_compiles_in_a_cache_of_its_own_then_warm(tmp_path, monkeypatch):
     monkeypatch.setattr(wall_time, "COLD_CASES", ["ddqn:cartpole --total-timesteps 200"])
     output = str(tmp_path / "wall_time")
