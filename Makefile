@@ -9,8 +9,9 @@ STAMP := $(VENV)/.installed
 train: $(STAMP)
 	$(BIN)/python cleanrl_style/ddqn.py cartpole
 
+# every test, on every core (pytest-xdist); the tests that start a Ray instance take turns (--dist loadgroup)
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadgroup
 
 # the tests of under a second each, for the edit-test loop; `make test` runs them all
 test-fast: $(STAMP)

@@ -1,5 +1,6 @@
-"""How long the test suite takes: the fast subset (`pytest -m "not slow"`, `make test-fast`) and,
-with --full, the whole suite (`make test`), each run once from a clean start in its own process.
+"""How long the test suite takes: the fast subset (`make test-fast`) and, with --full, the whole
+suite (`make test`), each run once from a clean start in its own process, with the flags that the
+Makefile gives pytest.
 
     python benchmarks/suite_time.py            # the fast subset
     python benchmarks/suite_time.py --full     # ... and the whole suite (several minutes)
@@ -14,6 +15,7 @@ import json
 import os
 import platform
 import re
+import shlex
 import subprocess
 import sys
 import time
@@ -24,7 +26,14 @@ import tyro
 from common import make_folder
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SUBSETS = {"fast subset": ["-m", "not slow"], "whole suite": []}
+TARGETS = {"fast subset": "test-fast", "whole suite": "test"}  # the Makefile's target of each
+
+
+def make_flags(target: str, makefile: str = os.path.join(ROOT, "Makefile")) -> list[str]:
+    """The flags that `make <target>` gives pytest (its recipe's `python -m pytest ...` line)."""
+    with open(makefile) as f:
+        recipe = re.search(rf"^{re.escape(target)}:.*\n\t.*-m pytest(.*)$", f.read(), re.MULTILINE)
+    return shlex.split(recipe.group(1))
 
 
 @dataclass
@@ -55,9 +64,9 @@ def time_pytest(flags: list[str]) -> dict:
 def main(config: Config) -> None:
     make_folder("suite_time.py", os.path.dirname(config.output) or ".", "--output")
     rows = {}
-    for name, flags in SUBSETS.items():
-        if flags or config.full:
-            rows[name] = time_pytest([*flags, *config.paths])
+    for name, target in TARGETS.items():
+        if target == "test-fast" or config.full:
+            rows[name] = time_pytest([*make_flags(target), *config.paths])
             print(f"{name}: {rows[name]['passed']} tests passed in {rows[name]['seconds']:.1f} s", flush=True)
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     with open(config.output + ".json", "w") as f:
@@ -67,9 +76,9 @@ def main(config: Config) -> None:
     lines = ["# The test suite's wall time", "", f"`{command}` on {machine}, nothing else running; each in a "
              "process of its own.", "",
              "| what | command | tests | wall seconds |", "|-|-|-|-|"]
-    commands = {"fast subset": "`make test-fast` (`pytest -m \"not slow\"`)", "whole suite": "`make test` (`pytest`)"}
     for name, row in rows.items():
-        lines.append(f"| {name} | {commands[name]} | {row['passed']} | {row['seconds']:.1f} |")
+        command = " ".join(["pytest", *(shlex.quote(flag) for flag in make_flags(TARGETS[name]))])
+        lines.append(f"| {name} | `make {TARGETS[name]}` (`{command}`) | {row['passed']} | {row['seconds']:.1f} |")
     with open(config.output + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")
 

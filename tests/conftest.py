@@ -4,7 +4,7 @@ import os
 import signal
 
 import pytest
-import torch._dynamo.config  # noqa: F401 - read before the line below, so that this process compiles where a test asks
+import torch._dynamo.config
 
 from cleanrl_style.plumbing.gradients import GradientStep
 from helpers import register_test_envs
@@ -15,6 +15,7 @@ DEFAULT_LEARNING_SEEDS = "1"
 # written): they are about what a process does (signals, checkpoints, resumes, sweeps), and a
 # compile costs each about 4 s. The tests of the compiled update compare it with the eager one in
 # this process; those that start a compiled process ask for it (the fixture compiled_processes).
+torch._dynamo.config.disable = False  # this process compiles where a test asks (a pytest-xdist worker inherits the line below)
 os.environ["TORCH_COMPILE_DISABLE"] = "1"
 
 
@@ -39,7 +40,7 @@ def learning_seeds(config) -> list[int]:
 
 # what the dev extra installs that the tests import (module: package): a broken install fails the
 # suite in one line, never a skip
-DEV_MODULES = {"scipy": "scipy", "matplotlib": "matplotlib", "optuna": "optuna", "ray": "ray", "envpool": "envpool"}
+DEV_MODULES = {"xdist": "pytest-xdist", "scipy": "scipy", "matplotlib": "matplotlib", "optuna": "optuna", "ray": "ray", "envpool": "envpool"}
 
 
 def missing_dev_modules() -> list[str]:

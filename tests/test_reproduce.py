@@ -25,6 +25,9 @@ from helpers import (ROOT, assert_curves_continue, command_line, assert_gone, de
 TINY = ["ddqn:cartpole", "ddqn:cartpole-buffer-500"]
 TINY_FLAGS = "--total-timesteps 300"
 
+# the tests that start a Ray instance take turns under `make test` (--dist loadgroup): one at a time on the machine
+RAY = pytest.param("ray", marks=pytest.mark.xdist_group("ray"))
+
 
 def tiny_config(tmp_path, **changes) -> reproduce.Config:
     fields = dict(sweep="tiny", presets=TINY, seeds=2, workers=2, runs_root=str(tmp_path / "runs"), extra=TINY_FLAGS,
@@ -211,7 +214,7 @@ def test_a_file_that_is_not_a_record_is_refused_without_running_it(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", ["local", "ray"])
+@pytest.mark.parametrize("backend", ["local", RAY])
 def test_a_killed_run_is_resumed_from_its_checkpoint(tmp_path, backend):
     config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1, backend=backend,
                          extra="--total-timesteps 6000 --checkpoint-frequency 1000")
@@ -229,6 +232,7 @@ def test_a_killed_run_is_resumed_from_its_checkpoint(tmp_path, backend):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")
 def test_a_local_ray_instance_listens_on_loopback_only(tmp_path):
     backend = reproduce.RayBackend(tiny_config(tmp_path, backend="ray"))
     try:
@@ -239,6 +243,7 @@ def test_a_local_ray_instance_listens_on_loopback_only(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")
 def test_a_ray_sweep_runs_the_same_jobs_and_returns_their_files(tmp_path):
     config = tiny_config(tmp_path, backend="ray")
     outcome = reproduce.sweep(config, reproduce.plan(config))
@@ -475,7 +480,7 @@ def wait_for_runs(sweep: subprocess.Popen, count: int, timeout: float = 120) -> 
 # Ray ends a dead driver's tasks once its raylet notices (about 3 s here); its two agent processes
 # find the raylet gone and exit about a minute later, and the test ends them sooner
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", ["local", "ray"])
+@pytest.mark.parametrize("backend", ["local", RAY])
 def test_a_killed_sweep_takes_its_runs_with_it(tmp_path, backend):
     long_runs = "--extra=--total-timesteps 100000000"
     sweep = subprocess.Popen(sweep_command(tmp_path, "--sweep", "killed", "--presets", "ddqn:cartpole", "ppo:cartpole",

@@ -19,4 +19,13 @@ def test_the_fast_subset_and_the_whole_suite_are_counted_and_written(tmp_path):
     assert fast["seconds"] > 0 and whole["seconds"] > 0
     table = (tmp_path / "times.md").read_text()
     assert "`python benchmarks/suite_time.py --full --paths tests/test_checkpoints.py`" in table
-    assert f"| fast subset | `make test-fast` (`pytest -m \"not slow\"`) | {fast['passed']} |" in table
+    assert f"| fast subset | `make test-fast` (`pytest -m 'not slow'`) | {fast['passed']} |" in table
+    assert f"| whole suite | `make test` (`pytest -n auto --dist loadgroup`) | {whole['passed']} |" in table
+
+
+def test_the_flags_are_the_makefiles(tmp_path):
+    makefile = tmp_path / "Makefile"
+    makefile.write_text('test: $(STAMP)\n\t$(BIN)/python -m pytest -n 3\n\ntest-fast: x\n\t$(BIN)/python -m pytest -m "not slow"\n')
+    assert suite_time.make_flags("test", str(makefile)) == ["-n", "3"]
+    assert suite_time.make_flags("test-fast", str(makefile)) == ["-m", "not slow"]
+    assert suite_time.make_flags("test") == ["-n", "auto", "--dist", "loadgroup"]

@@ -336,6 +336,7 @@ def test_a_trial_whose_learning_rate_is_about_0_is_pruned(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # one Ray instance at a time (Makefile: --dist loadgroup)
 def test_a_study_runs_its_stages_on_ray(tmp_path):
     study_config = config(tmp_path, study="ray", seeds=1, trials=1, backend="ray")
     assert tune.main(study_config) == 0
