@@ -12,10 +12,12 @@ from helpers import register_test_envs
 DEFAULT_LEARNING_SEEDS = "1"
 # The scripts and sweeps that a test starts as processes take their default update, but not
 # compiled by inductor (TORCH_COMPILE_DISABLE: torch.func's gradient of the same loss, run as
-# written): they are about what a process does (signals, checkpoints, resumes, sweeps), and a
-# compile costs each about 4 s. The tests of the compiled update compare it with the eager one in
-# this process; those that start a compiled process ask for it (the fixture compiled_processes).
-torch._dynamo.config.disable = False  # this process compiles where a test asks (a pytest-xdist worker inherits the line below)
+# written): they are about what a process does (signals, checkpoints, resumes, sweeps), not its
+# compile, which would cost each of them seconds. The tests of the compiled update compare it with
+# the eager one in this process; those that start a compiled process ask for it (the fixture
+# compiled_processes). This process, and a pytest-xdist worker that inherits the variable, compile
+# where a test asks: torch read its config before the variable was set, or is told here.
+torch._dynamo.config.disable = False
 os.environ["TORCH_COMPILE_DISABLE"] = "1"
 
 
@@ -40,7 +42,8 @@ def learning_seeds(config) -> list[int]:
 
 # what the dev extra installs that the tests import (module: package): a broken install fails the
 # suite in one line, never a skip
-DEV_MODULES = {"xdist": "pytest-xdist", "scipy": "scipy", "matplotlib": "matplotlib", "optuna": "optuna", "ray": "ray", "envpool": "envpool"}
+DEV_MODULES = {"xdist": "pytest-xdist", "scipy": "scipy", "matplotlib": "matplotlib", "optuna": "optuna", "ray": "ray",
+               "envpool": "envpool"}
 
 
 def missing_dev_modules() -> list[str]:

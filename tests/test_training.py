@@ -57,13 +57,20 @@ def test_making_a_run_changes_nothing_outside_it_until_it_starts(tmp_path):
     handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     torch.set_num_threads(2)
     random.seed(0)
-    draw = random.random()
+    np.random.seed(0)
+    torch.manual_seed(0)
+
+    def streams():
+        return random.getstate(), np.random.get_state()[1].tolist(), torch.get_rng_state().tolist()
+
+    before = streams()
     run = training.Training("toy.py", Args(runs_dir=str(tmp_path), exp_name="toy", seed=4))
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == handlers
-    assert torch.get_num_threads() == 2 and random.random() != draw  # not reseeded
+    assert torch.get_num_threads() == 2 and streams() == before  # not reseeded
     run.writer.close()
     started = training.Training.start("toy.py", Args(runs_dir=str(tmp_path / "b"), exp_name="toy", seed=4))
     assert signal.getsignal(signal.SIGTERM) == started.stops.ask_to_terminate and torch.get_num_threads() == 1
+    assert streams() != before and random.getstate() == (random.seed(4), random.getstate())[1]  # seeded with --seed
     started.end_training(0)
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == handlers
     started.writer.close()

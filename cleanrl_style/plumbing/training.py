@@ -199,8 +199,9 @@ class Training:
             resumed_args(args, self.restored["args"])
         self.log, self.stops = RunLog(args, preset, self.restored), Stops()
         # what the scripts' loops use most, by its short name
-        self.dir, self.writer, self.episodes, self.timer = self.log.dir, self.log.writer, self.log.episodes, self.log.timer
-        self.log_sps, self.log_timings, self.show_progress = self.log.log_sps, self.log.log_timings, self.log.show_progress
+        log = self.log
+        self.dir, self.writer, self.episodes, self.timer = log.dir, log.writer, log.episodes, log.timer
+        self.log_sps, self.log_timings, self.show_progress = log.log_sps, log.log_timings, log.show_progress
         self.device = torch.device("cuda" if args.cuda else "cpu")  # checks.check_run_flags refused --cuda without CUDA
         self.checkpoint_seconds: list[float] = []  # the seconds of each checkpoint
         self.model_state = dict
@@ -294,7 +295,7 @@ class Training:
     def write_failed(self, global_step: int, error: OSError | WriteFailed) -> None:
         """A file of the run could not be written: a failure, told in one line that names the checkpoint kept."""
         self.stops.write_failed(str(error) if isinstance(error, WriteFailed) else
-                          f"cannot write the run folder at step {global_step} ({error.strerror}); {self.kept()}")
+                                f"cannot write the run folder at step {global_step} ({error.strerror}); {self.kept()}")
 
     def end_training(self, global_step: int) -> str | None:
         """After the loop, whatever ended it: the wall seconds, the last SPS, the progress line
