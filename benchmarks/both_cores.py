@@ -1,5 +1,6 @@
 """Both cores: each -fast preset serial and pipelined, its envs in one process (sync) or split over two
-(--vector-mode split), against its 2-core limit, in interleaved rounds.
+(--vector-mode split), or over two collector processes (--num-collectors 2), against its 2-core limit,
+in interleaved rounds.
 
     python benchmarks/both_cores.py                 # 3 rounds of the three -fast presets (about 20 min on 2 cores)
     python benchmarks/both_cores.py --quick         # tiny windows, to check that everything runs
@@ -7,7 +8,8 @@
 Each round measures, one after the other, for each case:
   1. the env ceilings: the preset's vector env under random actions drawn beforehand, in one process
      (sync) and split over two (split: half the envs in a helper process, in lockstep);
-  2. the trainer in four layouts: serial or --pipeline, sync or split (throughput.measure_trainer: SPS
+  2. the trainer in four layouts (and pipelined with two collectors for --collectors-cases, on
+     EnvPool for --envpool-cases): serial or --pipeline, sync or split (throughput.measure_trainer: SPS
      over whole cycles after a warm-up, the shares of wall time the script logs, the cores its process
      tree kept busy);
   3. the 2-core limit: the whole run's CPU work spread over both cores. Per env step, the env's CPU
@@ -37,8 +39,9 @@ from cleanrl_style.plumbing.envs import EnvPoolVectorEnv
 from throughput import case_args, measure_ceiling, measure_trainer
 
 CASES = ["ppo:lunarlander-fast", "ppo_continuous:bipedalwalker-fast", "ddqn:cartpole-fast"]
-LAYOUTS = [("sync", False), ("split", False), ("sync", True), ("split", True)]  # (vector mode, pipelined)
-ENVPOOL_LAYOUTS = [("envpool", False), ("envpool", True)]  # for --envpool-cases
+LAYOUTS = [("sync", False, 1), ("split", False, 1), ("sync", True, 1), ("split", True, 1)]  # (vector mode, pipelined, collectors)
+ENVPOOL_LAYOUTS = [("envpool", False, 1), ("envpool", True, 1)]  # for --envpool-cases
+COLLECTORS_LAYOUTS = [("sync", True, 2)]  # for --collectors-cases
 
 
 @dataclass
@@ -47,6 +50,8 @@ class Config:
     """script:preset pairs, each at its preset's number of envs"""
     envpool_cases: list[str] = field(default_factory=lambda: ["ppo:lunarlander-fast"])
     """of those, the ones also measured with --vector-mode envpool, serial and pipelined"""
+    collectors_cases: list[str] = field(default_factory=lambda: ["ppo:lunarlander-fast"])
+    """of those, the ones also measured pipelined with two collector processes (--num-collectors 2)"""
     rounds: int = 3
     """interleaved rounds: each measures every case in every layout"""
     min_steps: int = 60_000
@@ -76,8 +81,13 @@ def limit_of(row: dict, mode: str = "sync") -> float:
     return two_core_limit(ceiling, per_step["act"], per_step["update"], per_step["other"])
 
 
-def layouts_of(name: str, config: Config) -> list[tuple[str, bool]]:
-    return LAYOUTS + (ENVPOOL_LAYOUTS if name in config.envpool_cases else [])
+def layouts_of(name: str, config: Config) -> list[tuple[str, bool, int]]:
+    return (LAYOUTS + (ENVPOOL_LAYOUTS if name in config.envpool_cases else [])
+            + (COLLECTORS_LAYOUTS if name in config.collectors_cases else []))
+
+
+def layout_name(mode: str, pipeline: bool, collectors: int) -> str:
+    return f"{mode}{' pipelined' if pipeline else ''}{f' x{collectors} collectors' if collectors > 1 else ''}"
 
 
 def measure_round(name: str, preset: str, config: Config, runs_dir: str) -> dict:
@@ -87,16 +97,18 @@ def measure_round(name: str, preset: str, config: Config, runs_dir: str) -> dict
     ceiling_steps = 500 if config.quick else config.ceiling_steps
     row = {"case": f"{name}:{preset}", "num_envs": num_envs, "layouts": {}}
     layouts = layouts_of(f"{name}:{preset}", config)
-    for mode in dict.fromkeys(mode for mode, _ in layouts):
+    for mode in dict.fromkeys(mode for mode, _, _ in layouts):
         args = case_args(script, preset, mode, num_envs, runs_dir, config.quick)
         row[f"ceiling_{mode}_sps"] = measure_ceiling(script, args, ceiling_steps)
         if mode == "envpool":  # its CPU seconds a step: one thread, as beside a pipelined learner on 2 cores
             one_thread = EnvPoolVectorEnv(args.env_id, num_envs, args.seed, args.max_episode_steps, num_threads=1)
             row["ceiling_envpool_one_thread_sps"] = measure_ceiling(script, args, ceiling_steps, one_thread)
-    for mode, pipeline in layouts:
+    for mode, pipeline, collectors in layouts:
         args = case_args(script, preset, mode, num_envs, runs_dir, config.quick, pipeline)
+        if collectors > 1:
+            args = dataclasses.replace(args, num_collectors=collectors)
         sps, shares, cores_busy, processes = measure_trainer(name, args, min_steps)
-        row["layouts"][f"{mode}{' pipelined' if pipeline else ''}"] = {
+        row["layouts"][layout_name(mode, pipeline, collectors)] = {
             "sps": sps, "cores_busy": cores_busy, **{f"{k}_share": v for k, v in shares.items()},
             "processes": processes}
     row["limit_sps"] = limit_of(row)

@@ -44,7 +44,7 @@ from cleanrl_style.plumbing.evaluation import evaluate_saved_model as evaluate_s
 from cleanrl_style.plumbing.logs import PhaseTimer, explained_variance
 from cleanrl_style.plumbing.gradients import GradientStep
 from cleanrl_style.plumbing.numpy_nets import acting_forward
-from cleanrl_style.plumbing.rollouts import Pipeline, Serial, checkpoint
+from cleanrl_style.plumbing.rollouts import checkpoint, rollout_source
 from cleanrl_style.plumbing.training import STOPS, Training, print_outcome
 
 
@@ -248,7 +248,7 @@ class Rollout:
     terminations: np.ndarray
     truncations: np.ndarray
     real: np.ndarray
-    ended_at: np.ndarray  # [steps]: time.perf_counter() when each vector step returned
+    ended_at: np.ndarray  # time.perf_counter() when each env's step returned
     last_values: np.ndarray  # [envs]
 
     @classmethod
@@ -259,7 +259,7 @@ class Rollout:
                    logprobs=alloc(shape, dtype=np.float32), values=alloc(shape, dtype=np.float32),
                    rewards=alloc(shape, dtype=np.float64), raw_rewards=alloc(shape, dtype=np.float64),
                    terminations=alloc(shape, dtype=bool), truncations=alloc(shape, dtype=bool),
-                   real=alloc(shape, dtype=bool), ended_at=alloc((num_steps,), dtype=np.float64),
+                   real=alloc(shape, dtype=bool), ended_at=alloc(shape, dtype=np.float64),
                    last_values=alloc((num_envs,), dtype=np.float32))
 
 
@@ -416,21 +416,31 @@ class Collector:
         self.obs_rms = RunningMeanStd(shape=(obs_dim,)) if args.norm_obs else None
         self.reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
         self.autoreset = np.zeros(args.num_envs, dtype=bool)  # envs whose next step is gymnasium's autoreset
+        self.obs, self.seed = None, args.seed  # a new run's envs reset at its first step, where they are observed
         if restored is None:
-            self.obs = self.observe(self.envs.reset(seed=args.seed)[0])
             return
         # a checkpoint's statistics and acting stream; each env starts a new episode (the interrupted are dropped)
         state, self.global_step = restored["collector"], restored["global_step"]
-        if self.obs_rms is not None:
-            self.obs_rms = running_statistics(state, prefix="obs_")
-        if self.reward_scaler is not None:
-            rms = self.reward_scaler.return_rms
-            rms.mean, rms.var, rms.count = (np.float64(x) for x in state["return_stats"])
+        self.set_statistics(state)
         self.policy.rng.bit_generator.state = state["acting_rng"]
         raw_obs = self.envs.reset(seed=(args.seed + restored["global_step"]) % 2**31)[0]
         self.obs = raw_obs if self.obs_rms is None else normalize_obs(raw_obs, self.obs_rms)
         if any(state["autoreset"]):
             self.envs, self.autoreset[:] = StandInAutoreset(self.envs, raw_obs), True
+
+    def set_statistics(self, state: dict) -> None:
+        """The observation and reward statistics of a checkpoint, or with --num-collectors the merged ones."""
+        if self.obs_rms is not None:
+            self.obs_rms = running_statistics(state, prefix="obs_")
+        if self.reward_scaler is not None:
+            self.reward_scaler.return_rms = running_statistics(state, prefix="return_")
+
+    def state(self) -> dict:
+        """What a checkpoint keeps of the collector: the observation statistics that the model keeps too,
+        the reward statistics and the acting stream."""
+        ret = self.reward_scaler and self.reward_scaler.return_rms
+        return {**statistics_values(self.obs_rms, prefix="obs_"), **statistics_values(ret, prefix="return_"),
+                "acting_rng": self.policy.rng.bit_generator.state}
 
     def observe(self, raw_obs: np.ndarray) -> np.ndarray:
         if self.obs_rms is None:
@@ -442,6 +452,8 @@ class Collector:
         """Fill `rollout` (a nonzero `stop[0]` ends it early); return what the learner logs (the weights'
         version, the seconds in the env and in acting, the std) and as `state` the collector's at the end:
         the observation statistics that the model keeps, the reward statistics and the acting stream."""
+        if self.obs is None:
+            self.obs = self.observe(self.envs.reset(seed=self.seed)[0])
         for step in range(len(rollout.obs)):
             if stop is not None and stop[0]:
                 break
@@ -463,11 +475,8 @@ class Collector:
             self.global_step += int(real.sum())
         rollout.last_values[:] = self.policy.value(self.obs)
         seconds, self.timer.seconds = self.timer.seconds, dict.fromkeys(self.timer.seconds, 0.0)
-        ret = self.reward_scaler and self.reward_scaler.return_rms
-        state = {**statistics_values(self.obs_rms, prefix="obs_"), "acting_rng": self.policy.rng.bit_generator.state,
-                 "return_stats": None if ret is None else [float(ret.mean), float(ret.var), float(ret.count)]}
         return {"policy_version": policy_version, "env_seconds": seconds["env"], "act_seconds": seconds["act"],
-                "action_std": action_std, "state": state}  # the std of the rollout's last step, which the update uses
+                "action_std": action_std, "state": self.state()}  # the std of the rollout's last step, which the update uses
 
     def close(self, interrupted: bool) -> None:
         close_envs(self.envs, self.vector_mode, interrupted)
@@ -504,11 +513,11 @@ def main(args: Args, preset: str = "") -> dict:
     step = GradientStep(functools.partial(ppo_loss, agent, args), agent, optimizer, args.max_grad_norm,
                         compile=args.compile, dynamic_batch=True)
     # the rollouts: filled here (Serial), or with --pipeline in a collector process (plumbing.rollouts)
-    make_collector = lambda acting_agent: Collector(args, run.dir, NumpyPolicy(acting_agent, acting_seed),  # noqa: E731
-                                                    obs_dim, restored)
+    make_collector = lambda acting_agent, part: Collector(part.args, run.dir,  # noqa: E731
+                                                          NumpyPolicy(acting_agent, part.acting_seed), obs_dim, part.restored)
     make_rollout = functools.partial(Rollout.zeros, args.update_timesteps // args.num_envs, args.num_envs, obs_dim,
                                      action_dim)
-    source = (Pipeline if args.pipeline else Serial)(make_collector, make_rollout, agent, restored)
+    source = rollout_source(args, make_collector, make_rollout, agent, restored, acting_seed)
     if restored:
         source.publish(agent, updates)  # the weights of the checkpoint's last update act next
     try:

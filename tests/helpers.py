@@ -26,7 +26,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing import runfolder
 from cleanrl_style.plumbing.checkpoints import CheckpointError, read_checkpoint, read_file
-from cleanrl_style.plumbing.rollouts import Pipeline, Serial
+from cleanrl_style.plumbing.rollouts import Pipeline, Serial, split_run
 from cleanrl_style.plumbing.runfolder import read_completed
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -600,11 +600,12 @@ def assert_pipeline_hands_over_serial_rollouts(script, args, agent, obs_dim: int
     and equal returns and advantages; only the weights' version differs: one update behind after
     the first rollout."""
     seed = np.random.SeedSequence(args.seed)
-    make_collector = lambda acting_agent: script.Collector(args, args.runs_dir,  # noqa: E731
-                                                           script.NumpyPolicy(acting_agent, seed), obs_dim)
+    make_collector = lambda acting_agent, part: script.Collector(part.args, args.runs_dir,  # noqa: E731
+                                                                 script.NumpyPolicy(acting_agent, part.acting_seed), obs_dim)
     make_rollout = functools.partial(script.Rollout.zeros, args.update_timesteps // args.num_envs, args.num_envs,
                                      obs_dim, *action_dims)
-    serial, pipeline = (source(make_collector, make_rollout, agent) for source in (Serial, Pipeline))
+    parts = split_run(args, None, seed, 1)
+    serial, pipeline = (source(make_collector, make_rollout, agent, parts) for source in (Serial, Pipeline))
     try:
         for version in range(3):
             (expected, expected_report), (handed, handed_report) = serial.next_rollout(), pipeline.next_rollout()

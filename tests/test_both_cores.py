@@ -24,7 +24,7 @@ def test_quick_mode_measures_every_layout_and_writes_its_files(tmp_path):
     (cases,) = both_cores.main(both_cores.Config(cases=["ppo:lunarlander-fast"], quick=True, output=output))
     (row,) = cases
     assert list(row["layouts"]) == ["sync", "split", "sync pipelined", "split pipelined", "envpool",
-                                    "envpool pipelined"]
+                                    "envpool pipelined", "sync pipelined x2 collectors"]
     assert all(row[f"ceiling_{mode}_sps"] > 0 for mode in ("sync", "split", "envpool", "envpool_one_thread"))
     assert row["limit_sps"] > 0 and row["limit_envpool_sps"] > 0
     assert all(layout["sps"] > 0 and layout["cores_busy"] > 0 for layout in row["layouts"].values())
@@ -33,6 +33,7 @@ def test_quick_mode_measures_every_layout_and_writes_its_files(tmp_path):
     assert names["sync"] == names["envpool"] == ["trainer"] and names["split"] == ["trainer", "env helper"]
     assert names["sync pipelined"] == names["envpool pipelined"] == ["learner", "collector"]
     assert names["split pipelined"] == ["learner", "collector", "env helper"]
+    assert names["sync pipelined x2 collectors"] == ["learner", "collector"]  # the second counted with the first
     assert json.load(open(output + ".json"))["rounds"] == [[json.loads(json.dumps(row))]]
     table = open(output + ".md").read()
     assert "| ppo:lunarlander-fast | 8 |" in table and "|  | split pipelined |" in table

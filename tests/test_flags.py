@@ -55,6 +55,7 @@ FLAG_TESTS = {
     "vector_mode": each("test_split_envs_give_the_run_of_sync_envs") | {"*": "test_envs.py::test_every_mode_gives_num_envs_envs_with_the_time_limit"},
     "pipeline": {"ddqn": "test_ddqn.py::test_pipelined_run_holds_the_replay_ratio_and_logs_every_tag",
                  **each("test_pipelined_run_logs_every_tag_and_lags_one_update", PPO)},
+    "num_collectors": {"ppo": "test_ppo.py::test_several_collectors_step_their_envs_and_merge_their_statistics"},
     "max_episode_steps": {"ddqn": "test_ddqn.py::test_truncation_is_stored_as_not_terminal",
                           "ppo": "test_ppo.py::test_autoreset_steps_are_no_transitions",
                           "ppo_continuous": "test_ppo_continuous.py::test_short_run_writes_every_tag"},

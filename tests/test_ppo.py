@@ -18,7 +18,7 @@ import torch
 
 from torch.utils.tensorboard import SummaryWriter
 
-from cleanrl_style.plumbing import training
+from cleanrl_style.plumbing import rollouts, training
 from cleanrl_style.plumbing.checkpoints import read_checkpoint, read_file
 from cleanrl_style.plumbing.evaluation import EVAL_SEED_OFFSET, evaluate
 from cleanrl_style.plumbing.gradients import GradientStep
@@ -517,6 +517,9 @@ BAD_INPUTS = [
     (["--max-grad-norm", "0"], "--max-grad-norm must be positive"),
     (["--target-kl", "0"], "--target-kl must be positive"),
     (["--update-timesteps", "100000000000"], "--update-timesteps and --hidden-size need about"),
+    (["--num-collectors", "0"], "--num-collectors must be at least 1"),
+    (["--num-envs", "4", "--pipeline", "--num-collectors", "3"], "--num-collectors (3) must divide --num-envs (4)"),
+    (["--num-envs", "4", "--num-collectors", "2"], "--num-collectors above 1 needs --pipeline"),
     *COMMON_BAD_INPUTS,
 ]
 
@@ -596,15 +599,19 @@ def choice_args(ppo, runs_dir, *flags):
                     "--num-minibatches", "2", "--gae-lambda", "0.95", "--norm-obs", "--norm-reward", *flags])
 
 
-# 12 steps per update: an update ends as the envs reset; 10: as their episodes end; 16: in the middle
-RESUME_CASES = [(12, 30, True, False), (12, 30, True, True), (10, 10, True, False), (16, 14, False, False)]
+# 12 steps per update: an update ends as the envs reset; 10: as their episodes end; 16: in the middle. Two
+# collectors: each goes on from the statistics of every step before the checkpoint, where in the uninterrupted
+# run it saw the other's last rollout one rollout late, so the run is not the same (its episodes are kept)
+SERIAL, PIPELINED, TWO_COLLECTORS = ["--no-pipeline"], ["--pipeline"], ["--pipeline", "--num-collectors", "2"]
+RESUME_CASES = [(12, 30, True, SERIAL), (12, 30, True, PIPELINED), (12, 30, False, TWO_COLLECTORS),
+                (10, 10, True, SERIAL), (16, 14, False, SERIAL)]
 
 
-@pytest.mark.parametrize("update_timesteps, checkpoint_at, exact, pipeline", RESUME_CASES,
-                         ids=["after-a-reset", "after-a-reset-pipelined", "after-an-episode", "mid-episode"])
-def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo, tmp_path, update_timesteps, checkpoint_at, exact,
-                                                        pipeline):
-    extra = ["--update-timesteps", str(update_timesteps), "--pipeline" if pipeline else "--no-pipeline"]
+@pytest.mark.parametrize("update_timesteps, checkpoint_at, exact, layout", RESUME_CASES,
+                         ids=["after-a-reset", "after-a-reset-pipelined", "after-a-reset-two-collectors",
+                              "after-an-episode", "mid-episode"])
+def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo, tmp_path, update_timesteps, checkpoint_at, exact, layout):
+    extra = ["--update-timesteps", str(update_timesteps), *layout]
     assert_resume_goes_on_as_the_uninterrupted_run(ppo, lambda runs_dir, *flags: choice_args(ppo, runs_dir, *extra, *flags),
                                                    tmp_path, 60, checkpoint_at, "agent", exact)
 
@@ -761,6 +768,37 @@ def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo, tmp_path):
     assert shared_memory_entries() <= before
 
 
+def test_several_collectors_step_their_envs_and_merge_their_statistics(ppo, tmp_path, monkeypatch):
+    forked = []
+
+    class Counted(rollouts.Worker):
+        def __init__(self, name, *rest):
+            super().__init__(name, *rest)
+            forked.append(name)
+
+    monkeypatch.setattr(rollouts, "Worker", Counted)
+    before = shared_memory_entries()
+    flags = ("--num-envs", "4", "--pipeline", "--num-collectors", "2", "--update-timesteps", "300", "--norm-obs",
+             "--norm-reward", "--save-model")
+    summary = ppo.main(short_args(ppo, tmp_path / "a", *flags))
+    assert forked == ["collector", "collector"] and summary["updates"] == 6 and summary["failure"] is None
+    events = read_events(summary["run_dir"])
+    assert [event.value for event in events.Scalars("charts/policy_lag")] == [0, 1, 1, 1, 1, 1]
+    # merged: every collector's observations of the 6 rollouts handed over, 4 first ones and 4 a step over 75 steps
+    saved = torch.load(summary["model_path"], weights_only=True)["obs_rms"]
+    assert saved["count"] == pytest.approx(1e-4 + 4 + 6 * 300)
+    # the checkpoint keeps each collector's acting stream; a layout's run is reproducible
+    state, _ = read_checkpoint(summary["run_dir"], "ppo.py")
+    assert len(state["collector"]["acting_rngs"]) == 2 and state["collector"]["return_count"] > 1000
+    again = ppo.main(short_args(ppo, tmp_path / "b", *flags))
+    assert again["episode_returns"] == summary["episode_returns"]
+    one = ppo.main(short_args(ppo, tmp_path / "c", "--num-envs", "4", "--pipeline", "--update-timesteps", "300",
+                              "--norm-obs", "--norm-reward"))  # one collector
+    assert one["episode_returns"] != summary["episode_returns"]  # each collector acts with its own stream
+    assert_gone(descendants(os.getpid()))
+    assert shared_memory_entries() <= before
+
+
 def test_serial_run_logs_no_lag(ppo, tmp_path):
     summary = ppo.main(short_args(ppo, tmp_path))
     assert {event.value for event in read_events(summary["run_dir"]).Scalars("charts/policy_lag")} == {0}
@@ -795,11 +833,12 @@ def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("vector_mode", ["async", "split"])
-def test_sigterm_to_every_process_of_a_pipelined_run_stops_it_the_same_way(tmp_path, vector_mode):
-    # as Slurm and systemd send it: the learner, its collector and their env processes (two async, one split helper)
+@pytest.mark.parametrize("layout", [["--vector-mode", "async"], ["--vector-mode", "split"], ["--num-collectors", "2"]],
+                         ids=["async", "split", "two-collectors"])
+def test_sigterm_to_every_process_of_a_pipelined_run_stops_it_the_same_way(tmp_path, layout):
+    # as Slurm and systemd send it: the learner, its collectors and their env processes (two async, one split helper)
     assert_a_terminated_run_resumes_where_it_stopped(
-        "ppo", ["cartpole", "--num-envs", "2", "--vector-mode", vector_mode, "--pipeline"], tmp_path, 3000, group=True)
+        "ppo", ["cartpole", "--num-envs", "2", *layout, "--pipeline"], tmp_path, 3000, group=True)
 
 
 def test_a_run_folder_that_can_no_longer_be_written_stops_the_run_in_one_line(ppo, tmp_path, monkeypatch, capsys):
@@ -856,11 +895,11 @@ def test_a_killed_collector_stops_the_learner_with_one_line(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("vector_mode, workers", [("sync", 1), ("async", 3)])
-def test_a_killed_learner_takes_its_collector_with_it(tmp_path, vector_mode, workers):
-    # the collector, and with async its two env processes
-    assert_a_killed_learner_takes_its_workers("ppo", ["cartpole", "--num-envs", "2", "--vector-mode", vector_mode],
-                                             tmp_path, workers)
+@pytest.mark.parametrize("layout, workers", [(["--vector-mode", "sync"], 1), (["--vector-mode", "async"], 3),
+                                             (["--num-collectors", "2"], 2)], ids=["sync", "async", "two-collectors"])
+def test_a_killed_learner_takes_its_collector_with_it(tmp_path, layout, workers):
+    # the collector, with async its two env processes; or both collectors
+    assert_a_killed_learner_takes_its_workers("ppo", ["cartpole", "--num-envs", "2", *layout], tmp_path, workers)
 
 
 # --- learning -----------------------------------------------------------------------------------

@@ -199,11 +199,12 @@ def saved_statistics(rms: RunningMeanStd | None) -> dict | None:
 
 
 def statistics_values(rms: RunningMeanStd | None, prefix: str = "") -> dict:
-    """What `running_statistics` reads back: `prefix` + mean and var (copies) and count, each None
+    """What `running_statistics` reads back: `prefix` + mean and var (array copies) and count, each None
     without statistics."""
     if rms is None:
         return dict.fromkeys((prefix + "mean", prefix + "var", prefix + "count"))
-    return {prefix + "mean": rms.mean.copy(), prefix + "var": rms.var.copy(), prefix + "count": float(rms.count)}
+    # arrays even of one value (a scalar statistic's update leaves numpy scalars), which a checkpoint keeps as tensors
+    return {prefix + "mean": np.array(rms.mean), prefix + "var": np.array(rms.var), prefix + "count": float(rms.count)}
 
 
 def running_statistics(values: dict | None, prefix: str = "") -> RunningMeanStd | None:

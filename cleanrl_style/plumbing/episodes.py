@@ -55,8 +55,9 @@ class RunningEpisodes:
             return 0
         ended = np.flatnonzero(dones)[:limit]
         ended_at = time.perf_counter() if ended_at is None else ended_at
-        for i in ended:
-            self.record(float(self.running_returns[i]), int(self.running_lengths[i]), global_step, ended_at)
+        for i in ended:  # `ended_at` is one time, or each env's
+            self.record(float(self.running_returns[i]), int(self.running_lengths[i]), global_step,
+                        float(ended_at[i]) if np.ndim(ended_at) else ended_at)
         self.running_returns[dones] = 0.0
         self.running_lengths[dones] = 0
         return len(ended)
@@ -93,7 +94,7 @@ class Episodes(RunningEpisodes):
 
     def add_rollout(self, rewards: np.ndarray, real: np.ndarray, dones: np.ndarray, ended_at: np.ndarray,
                     global_step: int) -> int:
-        """A rollout's vector steps ([steps, envs] arrays; `ended_at` [steps]) after `global_step`,
+        """A rollout's vector steps ([steps, envs] arrays; `ended_at` [steps] or [steps, envs]) after `global_step`,
         autoreset steps left out of the count; return the global step after it."""
         for step in range(len(real)):
             global_step += int(real[step].sum())
