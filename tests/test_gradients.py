@@ -2,6 +2,9 @@
 hand-built cases; the compiled step against the eager one; the count of compiles; the fall-back to
 eager where compiling fails."""
 
+import os
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -146,3 +149,31 @@ def test_the_compiled_tanh_is_torch_tanh_within_float_rounding():
     assert torch.isfinite(compiled).all()
     assert (compiled - torch.tanh(x)).abs().max().item() < 2e-7
     assert compiled[-4:].tolist() == [-1.0, -1.0, 1.0, 1.0]
+
+
+def test_torch_compile_switched_off_runs_the_same_gradient_uncompiled_and_loads_no_dynamo(monkeypatch):
+    """TORCH_COMPILE_DISABLE=1 (as torch reads it) or dynamo's own switch: the step's graph function runs as
+    written, torch.func's gradient of the same loss, and a process that asks need not load dynamo."""
+    monkeypatch.setattr(torch._dynamo.config, "disable", True)
+    assert gradients.compile_disabled() and not hasattr(gradients.compiled_gradients(), "_torchdynamo_orig_callable")
+    network = nn.Linear(3, 1)
+    with torch.no_grad():
+        network.weight.copy_(torch.tensor([[1.0, 2.0, 3.0]]))
+        network.bias.fill_(0.5)
+    step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=0.1), compile=True)
+    step(torch.ones(2, 3))
+    assert step.compiles == 0 and step.eager_graph
+    torch.testing.assert_close(network.weight, torch.tensor([[0.8, 1.8, 2.8]]))  # minus lr x the rows' sum
+    monkeypatch.setattr(torch._dynamo.config, "disable", False)
+    assert not gradients.compile_disabled() and hasattr(gradients.compiled_gradients(), "_torchdynamo_orig_callable")
+
+
+@pytest.mark.slow
+def test_without_dynamo_loaded_the_environment_switches_compile_off_and_asking_loads_nothing():
+    # dynamo costs a process about a second to load; an eager run, --help or a refused flag need not
+    probe = ("import sys; from cleanrl_style.plumbing import gradients; "
+             "print(gradients.compile_disabled(), 'torch._dynamo' in sys.modules)")
+    for value, expected in (("1", "True False"), ("0", "False False")):
+        out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True,
+                             env={**os.environ, "TORCH_COMPILE_DISABLE": value}).stdout
+        assert out.split() == expected.split()

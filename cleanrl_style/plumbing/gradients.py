@@ -24,6 +24,7 @@ says so in one line and goes on eager. The first compiled step prints how long c
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import threading
 import time
@@ -47,9 +48,14 @@ class _Loss(nn.Module):
 
 
 GRAPHS = [0]  # the graphs compiled in this process
-# each new loss (another script, other constants such as gamma or the clip range) is one more graph of the
-# same function: a process that trains many settings in turn (a sweep, the tests) keeps compiling them
-torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+
+
+def compile_disabled() -> bool:
+    """torch's own switch for torch.compile: torch._dynamo.config.disable where dynamo is loaded, else
+    TORCH_COMPILE_DISABLE=1 as dynamo reads it. Asked without loading dynamo, which costs a process
+    about a second that an eager run does not need."""
+    config = sys.modules.get("torch._dynamo.config")
+    return bool(config.disable) if config is not None else os.environ.get("TORCH_COMPILE_DISABLE") == "1"
 
 
 # On the CPU, where the scripts' small networks leave each step's time to overheads and to tanh: a C++
@@ -110,6 +116,11 @@ def compiled_gradients(cpu_options: dict | None = CPU_OPTIONS, guards: Callable 
     (`cpu_options=None, guards=None`: inductor's defaults, which benchmarks/update_cost.py times beside.)"""
     code = loss_gradients.__code__.replace()
     own = types.FunctionType(code, loss_gradients.__globals__, loss_gradients.__name__)
+    if compile_disabled():  # what torch.compile's function would run: this one, as written
+        return own
+    # each new loss (another script, other constants such as gamma or the clip range) is one more graph of the
+    # same function: a process that trains many settings in turn (a sweep, the tests) keeps compiling them
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     backend = functools.partial(count_and_compile, cpu_options=cpu_options)
     return torch.compile(own, backend=backend, options={"guard_filter_fn": guards} if guards else None)
 
@@ -127,7 +138,7 @@ class GradientStep:
         self.loss, self.optimizer, self.max_grad_norm = loss, optimizer, max_grad_norm
         self.dynamic_batch, self.name, self.compiles = dynamic_batch, name, 0
         self.parameters = [p for p in network.parameters() if p.requires_grad]
-        self.compiled = None
+        self.compiled, self.eager_graph = None, compile_disabled()  # eager_graph: torch.compile switched off
         if compile:
             self.holder = _Loss(network, loss)
             self.named = {name: p for name, p in self.holder.named_parameters() if p.requires_grad}
@@ -143,14 +154,14 @@ class GradientStep:
                 nn.utils.clip_grad_norm_(self.parameters, self.max_grad_norm)
             self.optimizer.step()
             return stats
-        if self.dynamic_batch:
+        if self.dynamic_batch and not self.eager_graph:
             for x in batch:
                 if x.dim():  # a 0-d input (PPO's scheduled std) has no batch dimension
                     torch._dynamo.maybe_mark_dynamic(x, 0)
         first = self.compile_seconds is None
         start = time.perf_counter()
         probe = None
-        if first and all(x.device.type == "cpu" for x in batch):
+        if first and not self.eager_graph and all(x.device.type == "cpu" for x in batch):
             # started here, not earlier, and joined below: no process is forked while it runs
             probe = threading.Thread(target=probe_compiler, name="probe-compiler", daemon=True)
             probe.start()
