@@ -39,7 +39,8 @@ from cleanrl_style.plumbing.envs import EnvPoolVectorEnv
 from throughput import case_args, measure_ceiling, measure_trainer
 
 CASES = ["ppo:lunarlander-fast", "ppo_continuous:bipedalwalker-fast", "ddqn:cartpole-fast"]
-LAYOUTS = [("sync", False, 1), ("split", False, 1), ("sync", True, 1), ("split", True, 1)]  # (vector mode, pipelined, collectors)
+# (vector mode, pipelined, collector processes)
+LAYOUTS = [("sync", False, 1), ("split", False, 1), ("sync", True, 1), ("split", True, 1)]
 ENVPOOL_LAYOUTS = [("envpool", False, 1), ("envpool", True, 1)]  # for --envpool-cases
 COLLECTORS_LAYOUTS = [("sync", True, 2)]  # for --collectors-cases
 

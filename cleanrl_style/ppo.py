@@ -485,8 +485,8 @@ def main(args: Args, preset: str = "") -> dict:
     step = GradientStep(functools.partial(ppo_loss, agent, args), agent, optimizer, args.max_grad_norm,
                         compile=args.compile, dynamic_batch=True)
     # the rollouts: filled here (Serial), or with --pipeline in collector processes (plumbing.rollouts)
-    make_collector = lambda acting_agent, part: Collector(part.args, run.dir,  # noqa: E731
-                                                          NumpyPolicy(acting_agent, part.acting_seed), obs_dim, part.restored)
+    make_collector = lambda acting_agent, part: Collector(  # noqa: E731
+        part.args, run.dir, NumpyPolicy(acting_agent, part.acting_seed), obs_dim, part.restored)
     make_rollout = functools.partial(Rollout.zeros, args.update_timesteps // args.num_envs, args.num_envs, obs_dim)
     source = rollout_source(args, make_collector, make_rollout, agent, restored, acting_seed)
     if restored:

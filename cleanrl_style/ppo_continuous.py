@@ -476,7 +476,7 @@ class Collector:
         rollout.last_values[:] = self.policy.value(self.obs)
         seconds, self.timer.seconds = self.timer.seconds, dict.fromkeys(self.timer.seconds, 0.0)
         return {"policy_version": policy_version, "env_seconds": seconds["env"], "act_seconds": seconds["act"],
-                "action_std": action_std, "state": self.state()}  # the std of the rollout's last step, which the update uses
+                "action_std": action_std, "state": self.state()}  # the std of its last step, which the update uses
 
     def close(self, interrupted: bool) -> None:
         close_envs(self.envs, self.vector_mode, interrupted)
@@ -513,8 +513,8 @@ def main(args: Args, preset: str = "") -> dict:
     step = GradientStep(functools.partial(ppo_loss, agent, args), agent, optimizer, args.max_grad_norm,
                         compile=args.compile, dynamic_batch=True)
     # the rollouts: filled here (Serial), or with --pipeline in a collector process (plumbing.rollouts)
-    make_collector = lambda acting_agent, part: Collector(part.args, run.dir,  # noqa: E731
-                                                          NumpyPolicy(acting_agent, part.acting_seed), obs_dim, part.restored)
+    make_collector = lambda acting_agent, part: Collector(  # noqa: E731
+        part.args, run.dir, NumpyPolicy(acting_agent, part.acting_seed), obs_dim, part.restored)
     make_rollout = functools.partial(Rollout.zeros, args.update_timesteps // args.num_envs, args.num_envs, obs_dim,
                                      action_dim)
     source = rollout_source(args, make_collector, make_rollout, agent, restored, acting_seed)

@@ -600,8 +600,8 @@ def assert_pipeline_hands_over_serial_rollouts(script, args, agent, obs_dim: int
     and equal returns and advantages; only the weights' version differs: one update behind after
     the first rollout."""
     seed = np.random.SeedSequence(args.seed)
-    make_collector = lambda acting_agent, part: script.Collector(part.args, args.runs_dir,  # noqa: E731
-                                                                 script.NumpyPolicy(acting_agent, part.acting_seed), obs_dim)
+    make_collector = lambda acting_agent, part: script.Collector(  # noqa: E731
+        part.args, args.runs_dir, script.NumpyPolicy(acting_agent, part.acting_seed), obs_dim)
     make_rollout = functools.partial(script.Rollout.zeros, args.update_timesteps // args.num_envs, args.num_envs,
                                      obs_dim, *action_dims)
     parts = split_run(args, None, seed, 1)

@@ -176,7 +176,8 @@ def test_statistics_merge_into_those_of_every_value_and_an_increment_is_what_was
     np.testing.assert_allclose(added["obs_var"], rest.var(0), rtol=1e-9)
     assert added["obs_count"] == pytest.approx(341)
     nothing = statistics_increment(before, before)
-    assert nothing["obs_count"] == 0 and merge_statistics(before, nothing)["obs_mean"].tolist() == before["obs_mean"].tolist()
+    assert nothing["obs_count"] == 0
+    assert merge_statistics(before, nothing)["obs_mean"].tolist() == before["obs_mean"].tolist()
     assert merge_statistics({"obs_mean": None, "obs_var": None, "obs_count": None}) == {}  # no statistics: none merged
 
 

@@ -69,6 +69,9 @@ def columns(rollout, envs: slice):
 
 
 # Running statistics in a collector's state: `name_mean`, `name_var`, `name_count` (None without them).
+MOMENTS = ("mean", "var", "count")
+
+
 def statistics_names(state: dict) -> list[str]:
     return [key[:-len("_count")] for key, value in state.items() if key.endswith("_count") and value is not None]
 
@@ -78,9 +81,9 @@ def merge_statistics(base: dict, *increments: dict) -> dict:
     Chan et al. that gymnasium's RunningMeanStd updates by: those of every value behind them all."""
     merged = {}
     for name in statistics_names(base):
-        moments = tuple(np.asarray(base[f"{name}_{m}"], dtype=np.float64) for m in ("mean", "var", "count"))
+        moments = tuple(np.asarray(base[f"{name}_{m}"], dtype=np.float64) for m in MOMENTS)
         for increment in increments:
-            moments = update_mean_var_count_from_moments(*moments, *(increment[f"{name}_{m}"] for m in ("mean", "var", "count")))
+            moments = update_mean_var_count_from_moments(*moments, *(increment[f"{name}_{m}"] for m in MOMENTS))
         merged.update({f"{name}_mean": np.asarray(moments[0]), f"{name}_var": np.asarray(moments[1]),
                        f"{name}_count": float(moments[2])})
     return merged
@@ -91,15 +94,17 @@ def statistics_increment(now: dict, before: dict) -> dict:
     is `now`), by the same formula solved for the increment."""
     increment = {}
     for name in statistics_names(now):
-        mean, var, count = (np.asarray(now[f"{name}_{m}"], dtype=np.float64) for m in ("mean", "var", "count"))
-        mean_0, var_0, count_0 = (np.asarray(before[f"{name}_{m}"], dtype=np.float64) for m in ("mean", "var", "count"))
+        mean, var, count = (np.asarray(now[f"{name}_{m}"], dtype=np.float64) for m in MOMENTS)
+        mean_0, var_0, count_0 = (np.asarray(before[f"{name}_{m}"], dtype=np.float64) for m in MOMENTS)
         added = float(count - count_0)
         if added <= 0:  # nothing new (a rollout stopped before its first step)
-            increment.update({f"{name}_mean": np.zeros_like(mean), f"{name}_var": np.zeros_like(var), f"{name}_count": 0.0})
+            increment.update({f"{name}_mean": np.zeros_like(mean), f"{name}_var": np.zeros_like(var),
+                              f"{name}_count": 0.0})
             continue
         added_mean = (count * mean - count_0 * mean_0) / added
         added_var = (var * count - var_0 * count_0 - np.square(added_mean - mean_0) * count_0 * added / count) / added
-        increment.update({f"{name}_mean": added_mean, f"{name}_var": np.maximum(added_var, 0.0), f"{name}_count": added})
+        increment.update({f"{name}_mean": added_mean, f"{name}_var": np.maximum(added_var, 0.0),
+                          f"{name}_count": added})
     return increment
 
 
