@@ -151,21 +151,25 @@ def test_the_compiled_tanh_is_torch_tanh_within_float_rounding():
     assert compiled[-4:].tolist() == [-1.0, -1.0, 1.0, 1.0]
 
 
-def test_torch_compile_switched_off_runs_the_same_gradient_uncompiled_and_loads_no_dynamo(monkeypatch):
+def test_torch_compile_switched_off_runs_the_same_gradient_uncompiled():
     """TORCH_COMPILE_DISABLE=1 (as torch reads it) or dynamo's own switch: the step's graph function runs as
-    written, torch.func's gradient of the same loss, and a process that asks need not load dynamo."""
-    monkeypatch.setattr(torch._dynamo.config, "disable", True)
-    assert gradients.compile_disabled() and not hasattr(gradients.compiled_gradients(), "_torchdynamo_orig_callable")
-    network = nn.Linear(3, 1)
-    with torch.no_grad():
-        network.weight.copy_(torch.tensor([[1.0, 2.0, 3.0]]))
-        network.bias.fill_(0.5)
-    step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=0.1), compile=True)
-    step(torch.ones(2, 3))
-    assert step.compiles == 0 and step.eager_graph
-    torch.testing.assert_close(network.weight, torch.tensor([[0.8, 1.8, 2.8]]))  # minus lr x the rows' sum
-    monkeypatch.setattr(torch._dynamo.config, "disable", False)
-    assert not gradients.compile_disabled() and hasattr(gradients.compiled_gradients(), "_torchdynamo_orig_callable")
+    written, torch.func's gradient of the same loss. (torch's own patch of its config: pytest's monkeypatch
+    would delete the setting on undo, which hides it from every later test in the process.)"""
+    with torch._dynamo.config.patch(disable=True):
+        assert gradients.compile_disabled()
+        assert not hasattr(gradients.compiled_gradients(), "_torchdynamo_orig_callable")
+        network = nn.Linear(3, 1)
+        with torch.no_grad():
+            network.weight.copy_(torch.tensor([[1.0, 2.0, 3.0]]))
+            network.bias.fill_(0.5)
+        step = GradientStep(linear_loss(network), network, torch.optim.SGD(network.parameters(), lr=0.1), compile=True)
+        step(torch.ones(2, 3))
+        assert step.compiles == 0 and step.eager_graph
+        torch.testing.assert_close(network.weight, torch.tensor([[0.8, 1.8, 2.8]]))  # minus lr x the rows' sum
+    with torch._dynamo.config.patch(disable=False):
+        assert not gradients.compile_disabled()
+        assert hasattr(gradients.compiled_gradients(), "_torchdynamo_orig_callable")
+    assert torch._dynamo.config.disable is False  # as conftest.py left it for this process
 
 
 @pytest.mark.slow
