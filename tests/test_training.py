@@ -185,7 +185,7 @@ def test_the_process_prints_its_run_and_exits_with_its_status(capsys, summary, s
 
 
 def test_sigterm_makes_the_next_checkpoint_due_and_that_checkpoint_ends_the_loop(tmp_path, capsys):
-    before = signal.getsignal(signal.SIGTERM)
+    before = signal.signal(signal.SIGTERM, signal.SIG_DFL)  # as in a script's process
     run = start(tmp_path, checkpoint_frequency=0)  # no checkpoints otherwise
     assert not run.checkpoint_due(0, 50, at_end=False)
     os.kill(os.getpid(), signal.SIGTERM)  # handled: the test process goes on
@@ -198,14 +198,34 @@ def test_sigterm_makes_the_next_checkpoint_due_and_that_checkpoint_ends_the_loop
     assert capsys.readouterr().err.strip() == (f"terminated (SIGTERM) at step 37; the checkpoint is {run.checkpoint_path}; "
                                                f"resume with: python cleanrl_style/toy.py --resume {run.dir}")
     run.end_training(37)
-    assert signal.getsignal(signal.SIGTERM) == before  # the run's handler goes with the run
+    # the run's handler goes with the run; a second SIGTERM as the process exits is ignored: it ends with 143
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+    signal.signal(signal.SIGTERM, before)
     summary = run.finish(None, {})
     assert summary["terminated"] and not os.path.exists(os.path.join(run.dir, "completed.json"))
 
 
+def test_a_process_with_its_own_sigterm_handler_gets_it_back_after_a_terminated_run(tmp_path):
+    def own(signum, frame):
+        pass
+
+    before = signal.signal(signal.SIGTERM, own)
+    try:
+        run = start(tmp_path, checkpoint_frequency=0)
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert run.stops.terminating
+        run.end_training(3)
+        assert signal.getsignal(signal.SIGTERM) is own
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 def test_a_ctrl_c_that_library_code_swallowed_ends_the_loop_at_the_next_checkpoint_due(tmp_path):
-    before = signal.getsignal(signal.SIGINT)
+    # Python's own Ctrl-C handler, which a run takes over (one that ignores Ctrl-C, it leaves alone):
+    # a test that ran before in this process may have left another
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
     run = start(tmp_path, checkpoint_frequency=0)
+    assert signal.getsignal(signal.SIGINT) == run.stops.ask_to_interrupt
     assert not run.checkpoint_due(0, 50, at_end=False)
     try:  # as torch's C++ code does with an exception raised in the Python it calls
         os.kill(os.getpid(), signal.SIGINT)
@@ -217,7 +237,8 @@ def test_a_ctrl_c_that_library_code_swallowed_ends_the_loop_at_the_next_checkpoi
     with pytest.raises(KeyboardInterrupt):
         run.checkpoint_due(50, 51, at_end=False)
     run.end_training(51)
-    assert signal.getsignal(signal.SIGINT) is before  # the run's handler goes with the run
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the run's handler goes with the run
+    signal.signal(signal.SIGINT, before)
 
 
 def test_pause_at_step_makes_a_checkpoint_due_there_that_ends_the_loop_as_sigterm_does(tmp_path, capsys):

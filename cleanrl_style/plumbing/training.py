@@ -135,7 +135,13 @@ class Stops:
             self.handlers[signal.SIGINT] = signal.signal(signal.SIGINT, self.ask_to_interrupt)
 
     def release(self) -> None:
+        """The process's own handlers back; but where SIGTERM stopped the run and the process had none (the
+        default kills it), further SIGTERMs are ignored: the process is on its way out with the run's status,
+        143, and a scheduler's second SIGTERM must not kill it mid-exit (Python's own handlers are gone by
+        the end of its shutdown, so only SIG_IGN holds to the last)."""
         for signum, handler in self.handlers.items():
+            if signum == signal.SIGTERM and handler == signal.SIG_DFL and self.asked is Stop.TERMINATED:
+                handler = signal.SIG_IGN
             signal.signal(signum, handler)
         self.handlers = {}
 
@@ -301,7 +307,7 @@ class Training:
         """After the loop, whatever ended it: the wall seconds, the last SPS, the progress line
         closed, and with --save-model the model saved unless it diverged (its last checkpoint is the
         model then); return the model's path. The signals are then the process's again (SIGTERM ends
-        it at once, as by default)."""
+        it at once, as by default, unless one stopped the run: see Stops.release)."""
         self.global_step = global_step
         self.seconds = time.perf_counter() - self.log.start_time
         self.final_sps = int(global_step / max(self.seconds, 1e-9))
