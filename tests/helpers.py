@@ -25,7 +25,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from torch.utils.tensorboard import SummaryWriter
 
 from cleanrl_style.plumbing import runfolder
-from cleanrl_style.plumbing.checkpoints import CheckpointError, read_checkpoint, read_file
+from cleanrl_style.plumbing.checkpoints import CHECKPOINT_FORMAT, CheckpointError, read_checkpoint, read_file
 from cleanrl_style.plumbing.rollouts import Pipeline, Serial, split_run
 from cleanrl_style.plumbing.runfolder import read_completed
 
@@ -475,10 +475,13 @@ def assert_a_killed_run_resumes(name: str, argv: list[str], runs_dir, total: int
 
 def assert_a_bad_checkpoint_falls_back_or_is_refused(script, make_args, runs_dir, capsys) -> None:
     """A truncated checkpoint is reported in one line and the one before it used; a tampered one
-    (a pickled call) is refused without running it."""
+    (a pickled call) is refused without running it; one of an older format (unnumbered, as before
+    checkpoints had one) is refused by --resume in one line."""
     first = script.main(make_args(runs_dir))
     path = os.path.join(first["run_dir"], "checkpoint.pt")
     assert os.path.exists(path + ".previous"), "make_args must give a run of two checkpoints or more"
+    unnumbered = read_checkpoint(first["run_dir"], script.SCRIPT.name)[0]
+    assert unnumbered.pop("format") == CHECKPOINT_FORMAT
     capsys.readouterr()
     with open(path, "r+b") as f:
         f.truncate(os.path.getsize(path) // 2)
@@ -492,6 +495,10 @@ def assert_a_bad_checkpoint_falls_back_or_is_refused(script, make_args, runs_dir
     with pytest.raises(CheckpointError, match="cannot be read .*no checkpoint before it"):
         read_checkpoint(first["run_dir"], script.SCRIPT.name)
     assert not marker.exists()
+    torch.save(unnumbered, path)
+    assert_cli_error(script, ["--resume", first["run_dir"]],
+                     f"{path} was written by an older version of {prog} (checkpoint format 1, this one reads "
+                     f"{CHECKPOINT_FORMAT}) and cannot be resumed", capsys)
 
 
 @contextlib.contextmanager

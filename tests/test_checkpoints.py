@@ -70,6 +70,18 @@ def test_a_missing_folder_checkpoint_or_another_scripts_checkpoint_is_refused(tm
         checkpoints.read_file(str(tmp_path / "nope.pt"))
 
 
+def test_a_checkpoint_of_another_format_is_refused_naming_both(tmp_path):
+    path = checkpoints.write_checkpoint(str(tmp_path), state(1))
+    assert checkpoints.read_file(path)["format"] == checkpoints.CHECKPOINT_FORMAT == 2
+    for written, age in ((None, "an older"), (1, "an older"), (3, "a newer")):
+        saved = {**state(1), **({} if written is None else {"format": written})}
+        torch.save(saved, path)
+        with pytest.raises(CheckpointError) as refusal:
+            checkpoints.read_checkpoint(str(tmp_path), "ppo.py")
+        assert str(refusal.value) == (f"{path} was written by {age} version of ppo.py (checkpoint format "
+                                      f"{written or 1}, this one reads 2) and cannot be resumed; start the run again")
+
+
 @dataclass
 class StepArgs:
     """An Args without an episode budget, as PPO's."""

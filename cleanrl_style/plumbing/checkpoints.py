@@ -24,6 +24,9 @@ from gymnasium.wrappers.utils import RunningMeanStd
 from cleanrl_style.plumbing.runfolder import MODEL_SUFFIX
 
 CHECKPOINT = "checkpoint.pt"
+# the layout of a checkpoint's fields, one more where a change leaves the scripts unable to go on from an older one
+# (1: unnumbered; 2: the PPO collectors' reward statistics as return_mean/var/count, like the observations')
+CHECKPOINT_FORMAT = 2
 # the flags a resumed run may change: its budgets, its outputs, its threads, whether its update is compiled
 # (those its Args have)
 RESUMABLE = ("total_timesteps", "total_episodes", "checkpoint_frequency", "eval_episodes", "eval_stochastic",
@@ -74,7 +77,7 @@ def write_checkpoint(run_dir: str, state: dict) -> str:
     """`state` into run_dir/checkpoint.pt atomically; the checkpoint before is kept as
     checkpoint.pt.previous, for one that a crash leaves unreadable."""
     path = os.path.join(run_dir, CHECKPOINT)
-    write_file(path, state, keep_previous=True)
+    write_file(path, {"format": CHECKPOINT_FORMAT, **state}, keep_previous=True)
     return path
 
 
@@ -97,6 +100,10 @@ def read_checkpoint(run_dir: str, script: str) -> tuple[dict, str]:
             continue
         if not isinstance(state, dict) or state.get("script") != script:
             raise CheckpointError(f"{candidate} is not a checkpoint of {script}")
+        if (written := state.get("format", 1)) != CHECKPOINT_FORMAT:
+            age = "an older" if written < CHECKPOINT_FORMAT else "a newer"
+            raise CheckpointError(f"{candidate} was written by {age} version of {script} (checkpoint format {written}, "
+                                  f"this one reads {CHECKPOINT_FORMAT}) and cannot be resumed; start the run again")
         return state, candidate
 
 
