@@ -233,13 +233,16 @@ def test_a_killed_run_is_resumed_from_its_checkpoint(tmp_path, backend):
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")
-def test_a_local_ray_instance_listens_on_loopback_only(tmp_path):
+def test_a_local_ray_instance_listens_on_loopback_only_and_runs_tasks_at_the_sweeps_priority(tmp_path, monkeypatch):
+    monkeypatch.delenv("RAY_worker_niceness", raising=False)
     backend = reproduce.RayBackend(tiny_config(tmp_path, backend="ray"))
     try:
         addresses = listening_addresses(descendants(os.getpid()) | {os.getpid()})
+        task_niceness = backend.ray.get(backend.ray.remote(num_cpus=1)(lambda: os.nice(0)).remote())
     finally:
         backend.close()
     assert addresses and addresses <= {"127.0.0.1", "0" * 24 + "01000000"}, addresses  # IPv4's and IPv6's loopback
+    assert task_niceness == os.nice(0)  # not Ray's own 15
 
 
 @pytest.mark.slow
