@@ -316,7 +316,7 @@ class RayBackend:
     def __init__(self, config: Config):
         if not config.ray_address:
             loopback_only()
-            # Ray starts its workers at nice 15, below whatever else runs here: beside one busy process a
+            # Ray starts its workers at nice 15, below whatever else runs here: beside two training runs a
             # tiny 4-run sweep took 488 s there, 47 s at the sweep's own priority (a niced sweep stays niced)
             os.environ.setdefault("RAY_worker_niceness", "0")
         import ray
