@@ -64,10 +64,11 @@ def test_the_breakdown_tells_a_busy_process_from_a_blocked_one_by_its_name():
     for row in rows.values():  # the three shares of a one-thread process add up to its wall time
         assert row["on_core"] + row["waiting_for_core"] + row["blocked"] == pytest.approx(1, abs=0.02)
         assert row["cores"] == row["on_core"]
-    # a spinner runs whenever a core is free (two cores, nothing else busy: nearly always)
-    assert rows["collector"]["on_core"] > 0.5 and rows["collector"]["blocked"] < 0.1
+    # a spinner is never blocked: it runs or waits for a core (how it splits the two depends on what else
+    # the machine runs, 0.40 on a core beside a 4-worker test suite); a sleeper is blocked nearly always
+    assert rows["collector"]["blocked"] < 0.1
     for name in ("main", "env helper"):
-        assert rows[name]["on_core"] < 0.1 and rows[name]["blocked"] > 0.8
+        assert rows[name]["on_core"] < 0.1 < rows["collector"]["on_core"] and rows[name]["blocked"] > 0.8
 
 
 def test_a_process_that_did_not_live_through_the_window_is_left_out():
