@@ -13,9 +13,9 @@ train: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -n auto --dist loadgroup
 
-# the tests of under a second each, for the edit-test loop; `make test` runs them all
+# the tests of under half a second each, on every core, for the edit-test loop; `make test` runs them all
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -n auto -m "not slow"
 
 install: $(STAMP)
 

@@ -53,12 +53,12 @@ def time_pytest(flags: list[str]) -> dict:
                             capture_output=True, text=True)
     seconds = time.perf_counter() - started
     last = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else ""
-    counts = {name: int(number) for number, name in re.findall(r"(\d+) (passed|failed|deselected|skipped|errors?)", last)}
+    counts = {name: int(number) for number, name in re.findall(r"(\d+) (passed|failed|skipped|errors?)", last)}
     if result.returncode != 0:
         failures = [line for line in result.stdout.splitlines() if line.startswith(("FAILED", "ERROR"))]
         sys.exit("\n".join([f"suite_time.py: pytest {' '.join(flags)} failed (exit {result.returncode}): {last}",
                              *failures]))
-    return {"seconds": round(seconds, 1), "passed": counts.get("passed", 0), "deselected": counts.get("deselected", 0)}
+    return {"seconds": round(seconds, 1), "passed": counts.get("passed", 0), "skipped": counts.get("skipped", 0)}
 
 
 def main(config: Config) -> None:

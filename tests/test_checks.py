@@ -147,6 +147,7 @@ def test_the_env_must_exist_and_have_the_scripts_action_space():
     assert str(error.value).startswith("toy.py needs a discrete action space; 'Pendulum-v1' has Box(")
 
 
+@pytest.mark.slow
 def test_the_vector_mode_must_fit_the_env_and_the_flags(monkeypatch):
     assert refusal(checks.check_vector_mode, vector_mode="native", env_id="LunarLander-v3").startswith(
         "gymnasium has no native vector env for 'LunarLander-v3'")

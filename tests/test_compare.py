@@ -19,6 +19,7 @@ def hand_built_sweep(root, sweep, preset, finals, sps, evaluated=False):
                       best_recent_return=final, **evaluation)
 
 
+@pytest.mark.slow
 def test_the_table_puts_the_second_sweep_against_the_firsts_spread(tmp_path):
     root = tmp_path / "runs"
     hand_built_sweep(root, "ref", "cartpole-fast", [400.0, 480.0], sps=1000)
@@ -47,6 +48,7 @@ def test_the_table_puts_the_second_sweep_against_the_firsts_spread(tmp_path):
     ]
 
 
+@pytest.mark.slow
 def test_a_third_sweep_is_judged_against_the_first(tmp_path):
     root = tmp_path / "runs"
     for sweep, finals in [("ref", [400.0, 480.0]), ("a", [450.0, 490.0]), ("b", [300.0, 500.0])]:

@@ -70,6 +70,7 @@ def near_copies(sources: dict[str, dict[str, list[str]]]) -> dict[tuple[str, str
     return found
 
 
+@pytest.mark.slow
 def test_near_copies_are_the_listed_variants_of_the_algorithm(ddqn, ppo, ppo_continuous):
     found = near_copies({name: definitions(module) for name, module in
                          {"ddqn": ddqn, "ppo": ppo, "ppo_continuous": ppo_continuous}.items()})

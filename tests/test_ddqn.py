@@ -167,6 +167,7 @@ def test_tau_moves_the_target_that_share_of_the_way_to_the_online_network(ddqn):
         assert torch.equal(value, q_network.state_dict()[key])
 
 
+@pytest.mark.slow
 def test_a_polyak_target_lags_where_a_copied_one_matches(ddqn, tmp_path):
     # after a run the copied target equals the online network at its last sync; a Polyak one does not
     copied = ddqn.main(short_args(ddqn, tmp_path / "copied", "--target-network-frequency", "1"))["objects"]
@@ -188,6 +189,7 @@ def test_the_learning_rate_anneals_to_0_over_the_step_budget(ddqn, tmp_path):
     assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.002 * (1 - last_gradient_step / 1200))
 
 
+@pytest.mark.slow
 def test_the_gradient_clip_reaches_the_gradient_step(ddqn, tmp_path, monkeypatch):
     # plumbing's GradientStep clips to the norm it is given (tests/test_gradients.py): the script gives it the flag
     given = []
@@ -203,6 +205,7 @@ def test_the_gradient_clip_reaches_the_gradient_step(ddqn, tmp_path, monkeypatch
     assert given == [0.5, None]
 
 
+@pytest.mark.slow
 def test_the_learning_rate_and_the_width_take_effect(ddqn, tmp_path):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--learning-rate", "0.002", "--hidden-size", "16"))
     q_network = summary["objects"]["q_network"]
@@ -569,6 +572,7 @@ def test_bad_input_from_the_shell_gives_no_traceback(tmp_path):
 
 
 @pytest.mark.parametrize("vector_mode", ["sync", "async", "native", "envpool"])
+@pytest.mark.slow
 def test_short_run_writes_every_tag(ddqn, tmp_path, vector_mode):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--num-envs", "2", "--vector-mode", vector_mode))
     # a gradient step per multiple of f=4 crossed once the memory holds a batch of 16: the vector step
@@ -600,11 +604,13 @@ def test_same_seed_same_returns(ddqn, tmp_path):
     assert_seed_determines_run(ddqn, lambda seed: short_args(ddqn, tmp_path, "--seed", seed), "q_network")
 
 
+@pytest.mark.slow
 def test_split_envs_give_the_run_of_sync_envs(ddqn, tmp_path):
     assert_split_runs_as_sync(ddqn, lambda mode: short_args(ddqn, tmp_path, "--num-envs", "4", "--vector-mode", mode),
                               "q_network")
 
 
+@pytest.mark.slow
 def test_saved_model_loads_and_evaluates(ddqn, tmp_path):
     summary = ddqn.main(short_args(ddqn, tmp_path, "--save-model", "--eval-episodes", "3"))
     loaded = ddqn.load_q_network(short_args(ddqn, tmp_path, "--load-model", summary["model_path"]), 4, 2)
@@ -724,6 +730,7 @@ def test_an_infinite_reward_stops_the_run_naming_the_step(ddqn, tmp_path, capsys
 
 
 @pytest.mark.parametrize("vector_mode", ["native", "envpool"])
+@pytest.mark.slow
 def test_cartpole_episodes_count_each_real_step_once(ddqn, tmp_path, vector_mode):
     # CartPole pays 1 per step, so an episode's length equals its return unless an autoreset step
     # (reward 0) were counted; the steps and the stored transitions are the real steps alone
@@ -765,6 +772,7 @@ def test_a_missing_envpool_is_one_line(ddqn, capsys, monkeypatch):
                      capsys)
 
 
+@pytest.mark.slow
 def test_capture_video_writes_the_first_envs_episodes(ddqn, tmp_path):
     summary = ddqn.main(*ddqn.cli(["--runs-dir", str(tmp_path), "--total-episodes", "2", "--capture-video"]))
     videos = os.listdir(os.path.join(summary["run_dir"], "videos"))

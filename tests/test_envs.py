@@ -119,6 +119,7 @@ def test_an_error_closing_envs_otherwise_is_not_hidden():
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "LunarLander-v3"])
+@pytest.mark.slow
 def test_split_envs_step_as_sync_envs_and_leave_no_helper(env_id):
     thunks = [lambda: gym.make(env_id) for _ in range(6)]
     sync, split = gym.vector.SyncVectorEnv(thunks), envs.SplitVectorEnv(thunks)

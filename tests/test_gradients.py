@@ -103,6 +103,7 @@ def test_the_first_compiled_step_prints_its_compile_time_once(monkeypatch, capsy
 
 
 @pytest.mark.compiled
+@pytest.mark.slow
 def test_a_compile_that_fails_goes_on_eager_with_one_line(monkeypatch, capsys):
     def failing(*arguments):
         raise RuntimeError("no C++ compiler found\nand more")
@@ -141,6 +142,7 @@ def test_steps_of_networks_alike_in_shape_keep_their_own_graphs():
 
 
 @pytest.mark.compiled
+@pytest.mark.slow
 def test_the_compiled_tanh_is_torch_tanh_within_float_rounding():
     """The CPU graphs compute tanh as 2 / (1 + exp(-2x)) - 1 (gradients.CPU_OPTIONS): within 2e-7 of
     torch.tanh everywhere, exactly +/-1 far out, and no NaN where exp overflows."""

@@ -537,12 +537,14 @@ def short_args(ppo, tmp_path, *flags):
                     *flags])
 
 
+@pytest.mark.slow
 def test_split_envs_give_the_run_of_sync_envs(ppo, tmp_path):
     assert_split_runs_as_sync(ppo, lambda mode: short_args(ppo, tmp_path, "--num-envs", "4", "--vector-mode", mode,
                                                             "--pipeline", "--norm-obs", "--norm-reward"), "agent")
 
 
 @pytest.mark.parametrize("vector_mode", ["sync", "async", "native", "envpool"])
+@pytest.mark.slow
 def test_short_run_writes_every_tag(ppo, tmp_path, vector_mode):
     summary = ppo.main(short_args(ppo, tmp_path, "--num-envs", "2", "--vector-mode", vector_mode))
     assert summary["updates"] == 2 and summary["global_step"] >= 1700
@@ -554,6 +556,7 @@ def test_short_run_writes_every_tag(ppo, tmp_path, vector_mode):
     assert_marked_completed(summary)
 
 
+@pytest.mark.slow
 def test_beyond_the_report_flags_run(ppo, tmp_path):
     summary = ppo.main(short_args(ppo, tmp_path, "--gae-lambda", "0.95", "--norm-adv", "--bootstrap-truncated",
                                   "--max-grad-norm", "0.5", "--anneal-lr", "--target-kl", "0.01", "--norm-obs",
@@ -575,6 +578,7 @@ def test_the_critics_learning_rate_and_the_width_take_effect(ppo, tmp_path):
     assert [group["lr"] for group in state["optimizer"]["param_groups"]] == [3e-4, 0.002]
 
 
+@pytest.mark.slow
 def test_same_seed_same_returns(ppo, tmp_path):
     assert_seed_determines_run(ppo, lambda seed: short_args(ppo, tmp_path, "--seed", seed), "agent")
 
@@ -610,6 +614,7 @@ RESUME_CASES = [(12, 30, True, SERIAL), (12, 30, True, PIPELINED), (12, 30, Fals
 @pytest.mark.parametrize("update_timesteps, checkpoint_at, exact, layout", RESUME_CASES,
                          ids=["after-a-reset", "after-a-reset-pipelined", "after-a-reset-two-collectors",
                               "after-an-episode", "mid-episode"])
+@pytest.mark.slow
 def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo, tmp_path, update_timesteps, checkpoint_at, exact, layout):
     extra = ["--update-timesteps", str(update_timesteps), *layout]
     assert_resume_goes_on_as_the_uninterrupted_run(ppo, lambda runs_dir, *flags: choice_args(ppo, runs_dir, *extra, *flags),
@@ -617,6 +622,7 @@ def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo, tmp_path, update_ti
 
 
 @pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
+@pytest.mark.slow
 def test_a_paused_run_resumes_as_the_uninterrupted_one(ppo, tmp_path, pipeline):
     # --pause-at-step 30 stops at the update ending at step 36, its budget (and so its lr schedule) untouched
     extra = ["--update-timesteps", "12", "--anneal-lr", "--pipeline" if pipeline else "--no-pipeline"]
@@ -637,6 +643,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, pipeline):
     assert_a_killed_run_resumes("ppo", argv, tmp_path, 20000)
 
 
+@pytest.mark.slow
 def test_a_saved_model_evaluates_with_its_saved_statistics(ppo, tmp_path):
     trained = ppo.main(short_args(ppo, tmp_path, "--norm-obs", "--save-model", "--eval-episodes", "3"))
     assert read_file(trained["model_path"])["obs_rms"]["count"] == pytest.approx(1e-4 + 1 + 1800)
@@ -650,6 +657,7 @@ def test_a_saved_model_evaluates_with_its_saved_statistics(ppo, tmp_path):
     assert not sampled["deterministic"]  # what sampling draws: test_evaluation_is_greedy_unless_asked_to_sample
 
 
+@pytest.mark.slow
 def test_a_checkpoint_or_a_run_folder_evaluates_as_its_model(ppo, tmp_path, capsys):
     # a finished run's checkpoint holds the model it ended with: the same returns as the saved model,
     # from the checkpoint file, from the run folder (its model), and with no training budget at all
@@ -675,6 +683,7 @@ def test_a_model_of_another_env_or_script_is_refused_in_one_line(ppo, ppo_contin
 
 
 @pytest.mark.filterwarnings("ignore:invalid value encountered")
+@pytest.mark.slow
 def test_an_infinite_reward_stops_the_run_naming_the_step(ppo, tmp_path):
     summary = ppo.main(choice_args(ppo, tmp_path, "--env-id", INFINITE_REWARD_ENV_ID, "--total-timesteps", "2000",
                                    "--checkpoint-frequency", "100", "--save-model", "--no-norm-reward"))
@@ -687,6 +696,7 @@ def test_an_infinite_reward_stops_the_run_naming_the_step(ppo, tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore:invalid value encountered")
+@pytest.mark.slow
 def test_an_infinite_reward_stops_a_pipelined_run_and_its_collector(ppo, tmp_path, capsys):
     summary = ppo.main(choice_args(ppo, tmp_path, "--env-id", INFINITE_REWARD_ENV_ID, "--total-timesteps", "4000",
                                    "--checkpoint-frequency", "100", "--no-norm-reward", "--pipeline"))
@@ -749,6 +759,7 @@ def test_pipeline_hands_over_the_serial_rollouts(ppo, tmp_path):
     assert_pipeline_hands_over_serial_rollouts(ppo, args, ppo.Agent(4, 2, 64), 4)
 
 
+@pytest.mark.slow
 def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo, tmp_path):
     before = shared_memory_entries()
     summary = ppo.main(short_args(ppo, tmp_path, "--num-envs", "2", "--pipeline", "--update-timesteps", "300",
@@ -768,6 +779,7 @@ def test_pipelined_run_logs_every_tag_and_lags_one_update(ppo, tmp_path):
     assert shared_memory_entries() <= before
 
 
+@pytest.mark.slow
 def test_several_collectors_step_their_envs_and_merge_their_statistics(ppo, tmp_path, monkeypatch):
     forked = []
 
@@ -799,6 +811,7 @@ def test_several_collectors_step_their_envs_and_merge_their_statistics(ppo, tmp_
     assert shared_memory_entries() <= before
 
 
+@pytest.mark.slow
 def test_serial_run_logs_no_lag(ppo, tmp_path):
     summary = ppo.main(short_args(ppo, tmp_path))
     assert {event.value for event in read_events(summary["run_dir"]).Scalars("charts/policy_lag")} == {0}

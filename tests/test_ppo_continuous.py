@@ -243,6 +243,7 @@ def pendulum_args(ppo_continuous, tmp_path, *flags):
 
 
 @pytest.mark.parametrize("vector_mode", ["sync", "async"])
+@pytest.mark.slow
 def test_short_run_writes_every_tag(ppo_continuous, tmp_path, vector_mode):
     summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--num-envs", "2",
                                                 "--vector-mode", vector_mode))
@@ -255,6 +256,7 @@ def test_short_run_writes_every_tag(ppo_continuous, tmp_path, vector_mode):
     assert_marked_completed(summary)
 
 
+@pytest.mark.slow
 def test_envpool_bipedalwalker_run(ppo_continuous, tmp_path):
     summary = ppo_continuous.main(*ppo_continuous.cli(
         ["bipedalwalker-fast", "--vector-mode", "envpool", "--num-envs", "2", "--update-timesteps", "512",
@@ -263,6 +265,7 @@ def test_envpool_bipedalwalker_run(ppo_continuous, tmp_path):
     assert TAGS - {"charts/episodic_return", "charts/episodic_length"} <= scalar_tags(summary["run_dir"])
 
 
+@pytest.mark.slow
 def test_learned_std_and_the_other_flags_run(ppo_continuous, tmp_path):
     summary = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--learn-std", "--gae-lambda", "0.95",
                                                 "--norm-adv", "--bootstrap-truncated", "--norm-obs", "--norm-reward",
@@ -277,11 +280,13 @@ def test_learned_std_and_the_other_flags_run(ppo_continuous, tmp_path):
     assert lrs == pytest.approx([3e-4, 1.5e-4])  # annealed linearly over the 2 updates
 
 
+@pytest.mark.slow
 def test_same_seed_same_returns(ppo_continuous, tmp_path):
     assert_seed_determines_run(ppo_continuous, lambda seed: pendulum_args(ppo_continuous, tmp_path, "--seed", seed), "agent")
 
 
 @pytest.mark.parametrize("pipeline", ["--no-pipeline", "--pipeline"])
+@pytest.mark.slow
 def test_split_envs_give_the_run_of_sync_envs(ppo_continuous, tmp_path, pipeline):
     assert_split_runs_as_sync(ppo_continuous, lambda mode: pendulum_args(ppo_continuous, tmp_path, "--num-envs", "2",
                                                                          "--vector-mode", mode, pipeline), "agent")
@@ -359,6 +364,7 @@ def choice_args(ppo_continuous, runs_dir, *flags):
 
 @pytest.mark.parametrize("extra", [["--no-pipeline"], ["--pipeline"], ["--pipeline", "--vector-mode", "split"]],
                          ids=["serial", "pipelined", "pipelined-split"])
+@pytest.mark.slow
 def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo_continuous, tmp_path, extra):
     assert_resume_goes_on_as_the_uninterrupted_run(
         ppo_continuous, lambda runs_dir, *flags: choice_args(ppo_continuous, runs_dir, *extra, *flags), tmp_path, 60, 30,
@@ -373,6 +379,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
 
 
 @pytest.mark.parametrize("learn_std", [False, True], ids=["scheduled-std", "learned-std"])
+@pytest.mark.slow
 def test_a_saved_model_evaluates_with_its_saved_statistics(ppo_continuous, tmp_path, learn_std):
     std_flag = "--learn-std" if learn_std else "--no-learn-std"
     trained = ppo_continuous.main(pendulum_args(ppo_continuous, tmp_path, "--norm-obs", std_flag, "--save-model",

@@ -50,6 +50,7 @@ def sleep(connection, control):
         time.sleep(0.01)
 
 
+@pytest.mark.slow
 def test_the_breakdown_tells_a_busy_process_from_a_blocked_one_by_its_name():
     # a spinning "collector" and a sleeping "env helper" beside this process, which sleeps too
     with throughput.ProcessTree(interval=0.02) as tree:

@@ -150,6 +150,7 @@ TUNED_PRESETS = [("ppo", "lunarlander-fast-tuned", "lunarlander-fast", "ppo-luna
 
 
 @pytest.mark.parametrize("script, tuned, preset, study_name, number", TUNED_PRESETS, ids=[t[1] for t in TUNED_PRESETS])
+@pytest.mark.slow
 def test_a_tuned_preset_is_its_preset_with_the_flags_of_its_studys_trial(script, tuned, preset, study_name, number):
     folder = os.path.join(ROOT, "benchmarks", "results", "tuning", study_name)
     study = optuna.load_study(study_name=study_name, storage=f"sqlite:///{os.path.join(folder, tune.STUDY_FILE)}")
@@ -171,6 +172,7 @@ def test_a_study_keeps_its_settings(tmp_path):
         tune.keep_settings(study, config(tmp_path, seeds=3), ["ent-coef=float:0:0.1"])
 
 
+@pytest.mark.slow
 def test_a_continued_study_draws_new_flags_and_the_same_ones_again_from_the_same_trials(tmp_path):
     dimensions = tune.check_space(["ent-coef=float:0:0.1", "gamma=cat:0.99,0.999"], [("ppo", "cartpole")], [])
 
@@ -190,6 +192,7 @@ def test_a_continued_study_draws_new_flags_and_the_same_ones_again_from_the_same
 
 
 @pytest.mark.parametrize("prune_from, pruned_at", [(0.0, [0, 1, 2]), (0.5, [1, 2]), (0.75, [2]), (0.8, [])])
+@pytest.mark.slow
 def test_the_median_pruner_prunes_from_its_fraction_on(tmp_path, prune_from, pruned_at):
     """Three finished trials reported 0, 10, 20 at each of the stages 0.25, 0.5 and 0.75; a trial
     that reports -1 at a stage is pruned there only where the stage is at --prune-from or later."""
