@@ -4,7 +4,6 @@ import itertools
 
 import numpy as np
 import pytest
-from scipy import stats
 
 import claims
 import common
@@ -238,6 +237,8 @@ def test_bootstrap_intervals_on_cases_counted_by_hand():
 
 
 def test_the_interval_is_the_95_percent_percentile_bootstrap_of_the_iqm():
+    from scipy import stats  # here, not at the top: its import (about 2 s) is paid by the worker that runs these two
+
     # replayed independently: the same resamples (the generator's draws), scipy's IQM of each, the
     # 2.5th and 97.5th percentiles; another confidence level, IQM or resampling differs
     values = np.array([3.0, -1.0, 8.0, 2.5, 6.0, 0.5, 4.0])
@@ -255,6 +256,8 @@ def test_the_interval_is_the_95_percent_percentile_bootstrap_of_the_iqm():
 
 
 def test_the_statistics_agree_with_scipy_on_random_data():
+    from scipy import stats
+
     rng = np.random.default_rng(0)
     for n in range(1, 40):
         values, reference = rng.normal(size=n), rng.integers(0, 4, size=rng.integers(1, 12)).astype(float)  # ties
