@@ -73,7 +73,7 @@ def test_a_missing_folder_checkpoint_or_another_scripts_checkpoint_is_refused(tm
 def test_a_checkpoint_of_another_format_is_refused_naming_both(tmp_path):
     path = checkpoints.write_checkpoint(str(tmp_path), state(1))
     assert checkpoints.read_file(path)["format"] == checkpoints.CHECKPOINT_FORMAT == 2
-    for written, age in ((None, "an older"), (1, "an older"), (3, "a newer")):
+    for written, age in ((None, "an older"), (1, "an older"), (3, "a newer"), ("2", "another")):
         saved = {**state(1), **({} if written is None else {"format": written})}
         torch.save(saved, path)
         with pytest.raises(CheckpointError) as refusal:

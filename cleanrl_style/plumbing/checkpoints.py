@@ -101,7 +101,8 @@ def read_checkpoint(run_dir: str, script: str) -> tuple[dict, str]:
         if not isinstance(state, dict) or state.get("script") != script:
             raise CheckpointError(f"{candidate} is not a checkpoint of {script}")
         if (written := state.get("format", 1)) != CHECKPOINT_FORMAT:
-            age = "an older" if written < CHECKPOINT_FORMAT else "a newer"
+            age = ("another" if not isinstance(written, int) else "an older" if written < CHECKPOINT_FORMAT
+                   else "a newer")
             raise CheckpointError(f"{candidate} was written by {age} version of {script} (checkpoint format {written}, "
                                   f"this one reads {CHECKPOINT_FORMAT}) and cannot be resumed; start the run again")
         return state, candidate
