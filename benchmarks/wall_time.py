@@ -82,6 +82,9 @@ def run(package_root: str, script: str, flags: list[str], runs_dir: str, **envir
     seconds = time.perf_counter() - start
     if result.returncode:
         raise RuntimeError(f"{script}.py {' '.join(flags)} failed:\n{result.stderr[-2000:]}")
+    fallback = re.search(r"^cannot compile .*$", result.stderr, re.M)
+    if fallback and "--no-compile" not in flags:  # an eager run timed as a compiled one would be a wrong row
+        raise RuntimeError(f"{script}.py {' '.join(flags)} did not compile: {fallback.group(0)}")
     (new,) = set(os.listdir(runs_dir)) - before
     summary = read_completed(os.path.join(runs_dir, new))
     compiles = [float(x) for x in re.findall(r"^compiling [^:]+: ([\d.]+) s$", result.stderr, re.M)]

@@ -175,6 +175,16 @@ def test_torch_compile_switched_off_runs_the_same_gradient_uncompiled():
 
 
 @pytest.mark.slow
+def test_the_compilers_probe_imports_nothing_in_its_thread():
+    # two threads importing at once can hand one a half-initialised module (setuptools' distutils shim is one
+    # the probe pulls in): the compile that then fails sends the run eager. A fresh process, where none is loaded
+    probe = ("import sys, torch._dynamo; from cleanrl_style.plumbing import gradients; gradients.import_compiler(); "
+             "before = set(sys.modules); gradients.probe_compiler(); print(sorted(set(sys.modules) - before))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+@pytest.mark.slow
 def test_without_dynamo_loaded_the_environment_switches_compile_off_and_asking_loads_nothing():
     # dynamo costs a process about a second to load; an eager run, --help or a refused flag need not
     probe = ("import sys; from cleanrl_style.plumbing import gradients; "

@@ -31,3 +31,11 @@ def test_the_cold_compile_mode_compiles_in_a_cache_of_its_own_then_warm(tmp_path
     (row,) = wall_time.main(wall_time.Config(cold_compile=True, output=output))
     assert row["cold_compile_s"] > 0 and row["warm_compile_s"] > 0  # both runs compiled and said so
     assert "| ddqn:cartpole --total-timesteps 200 |" in open(output + "_cold.md").read()
+
+
+def test_a_run_that_fell_back_to_eager_is_refused_not_timed_as_compiled(tmp_path, monkeypatch):
+    said = "cannot compile the gradient step (ImportError: cannot import name 'x'); training eager"
+    monkeypatch.setattr(wall_time.subprocess, "run", lambda *a, **k: wall_time.subprocess.CompletedProcess(
+        a[0], 0, stdout="", stderr=f"some line\n{said}\n"))
+    with pytest.raises(RuntimeError, match=r"ddqn\.py cartpole did not compile: cannot compile the gradient step"):
+        wall_time.run(wall_time.ROOT, "ddqn", ["cartpole"], str(tmp_path))

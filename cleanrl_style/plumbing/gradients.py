@@ -74,12 +74,24 @@ def count_and_compile(graph, example_inputs, cpu_options: dict | None = CPU_OPTI
     return compile_fx(graph, example_inputs, config_patches=cpu_options if on_cpu else None)
 
 
+def import_compiler() -> None:
+    """The modules the compile and `probe_compiler` use, imported in this thread before the probe starts:
+    importing in two threads at once (setuptools' distutils shim, inductor's cyclic imports) can hand one of
+    them a half-initialised module, and the compile then fails and the run goes on eager. The compile
+    imports them anyway; what runs beside the trace is only the probe's waiting."""
+    try:
+        import torch.utils.cpp_extension  # noqa: F401 - what the vector-ISA probe builds with
+        from torch._inductor import codecache, cpu_vec_isa, compile_fx  # noqa: F401
+    except Exception:  # noqa: BLE001 - the compile that follows imports the same and says why
+        pass
+
+
 def probe_compiler() -> None:
     """What inductor finds out once per process before it loads a compiled CPU graph, even from its cache:
     the vector instructions the C++ compiler can build and load (a compile and a child process each) and
     the hash of torch's sources. Run in a thread beside the first trace, they wait on other processes and
     on files while the trace holds the interpreter; whatever fails here is found again, and reported, by
-    the compile itself."""
+    the compile itself. Its modules are imported before (`import_compiler`)."""
     try:
         from torch._inductor import codecache, cpu_vec_isa
 
@@ -163,6 +175,7 @@ class GradientStep:
         probe = None
         if first and not self.eager_graph and all(x.device.type == "cpu" for x in batch):
             # started here, not earlier, and joined below: no process is forked while it runs
+            import_compiler()
             probe = threading.Thread(target=probe_compiler, name="probe-compiler", daemon=True)
             probe.start()
         try:
