@@ -43,7 +43,7 @@ class Config:
     output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "suite_time")
     """where to write the results (.json and .md are added)"""
     paths: tuple[str, ...] = ()
-    """test files or folders to run, relative to the project (default: all of tests/)"""
+    """test files or folders to run, relative to the project or absolute (default: all of tests/)"""
 
 
 def time_pytest(flags: list[str]) -> dict:

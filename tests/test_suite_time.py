@@ -7,20 +7,47 @@ import pytest
 import suite_time
 
 
+HAND_BUILT = """import pytest
+
+
+def test_one():
+    pass
+
+
+def test_two():
+    pass
+
+
+@pytest.mark.slow
+def test_slow():
+    pass
+
+
+@pytest.mark.skip(reason="a skip is counted apart")
+def test_skipped():
+    pass
+"""
+
+
 @pytest.mark.slow
 def test_the_fast_subset_and_the_whole_suite_are_counted_and_written(tmp_path):
-    # test_checkpoints.py: one of its tests (a child process) is slow, the fast subset leaves it out
-    paths = ("tests/test_checkpoints.py",)
-    suite_time.main(suite_time.Config(full=True, output=str(tmp_path / "times"), paths=paths))
+    # a hand-built file of known counts, in a folder of its own: pytest runs it with the Makefile's flags and
+    # without the project's conftest, whose imports (torch) each xdist worker would pay for nothing here
+    tests = tmp_path / "hand"
+    tests.mkdir()
+    (tests / "test_hand.py").write_text(HAND_BUILT)
+    (tests / "conftest.py").write_text('def pytest_configure(config):\n'
+                                       '    config.addinivalue_line("markers", "slow: a slow one")\n')
+    suite_time.main(suite_time.Config(full=True, output=str(tmp_path / "times"), paths=(str(tests),)))
     with open(tmp_path / "times.json") as f:
         rows = json.load(f)["rows"]
     fast, whole = rows["fast subset"], rows["whole suite"]
-    assert fast["passed"] > 0 and whole["passed"] == fast["passed"] + 1 and fast["skipped"] == whole["skipped"] == 0
+    assert (fast["passed"], fast["skipped"], whole["passed"], whole["skipped"]) == (2, 1, 3, 1)
     assert fast["seconds"] > 0 and whole["seconds"] > 0
     table = (tmp_path / "times.md").read_text()
-    assert "`python benchmarks/suite_time.py --full --paths tests/test_checkpoints.py`" in table
-    assert f"| fast subset | `make test-fast` (`pytest -n auto -m 'not slow'`) | {fast['passed']} |" in table
-    assert f"| whole suite | `make test` (`pytest -n auto --dist loadgroup`) | {whole['passed']} |" in table
+    assert f"`python benchmarks/suite_time.py --full --paths {tests}`" in table
+    assert "| fast subset | `make test-fast` (`pytest -n auto -m 'not slow'`) | 2 |" in table
+    assert "| whole suite | `make test` (`pytest -n auto --dist loadgroup`) | 3 |" in table
 
 
 def test_the_flags_are_the_makefiles(tmp_path):
