@@ -130,11 +130,26 @@ def check_sweep_outputs(config, tmp_path):
         ("cartpole", "2", "300", "2"), ("cartpole-buffer-500", "2", "300", "2")]
 
 
+@pytest.fixture(scope="module")
+def finished_sweep(tmp_path_factory):
+    """The tiny sweep run once to its end on the local backend, with its records, and its outcome: the tests
+    that start from a finished sweep copy it (they share an xdist group, so one worker runs it once)."""
+    root = tmp_path_factory.mktemp("finished-sweep")
+    config = tiny_config(root, records_root=str(root / "records"))
+    return root, reproduce.sweep(config, reproduce.plan(config))
+
+
+def copy_of(finished_sweep, tmp_path) -> None:
+    shutil.copytree(finished_sweep[0], tmp_path, dirs_exist_ok=True)
+
+
 @pytest.mark.slow
-def test_a_local_sweep_runs_resumes_and_plots(tmp_path):
-    config = tiny_config(tmp_path)
-    outcome = reproduce.sweep(config, reproduce.plan(config))
+@pytest.mark.xdist_group("finished-sweep")
+def test_a_local_sweep_runs_resumes_and_plots(tmp_path, finished_sweep):
+    _, outcome = finished_sweep
     assert len(outcome["ran"]) == 4 and not outcome["failed"] and not outcome["skipped"]
+    copy_of(finished_sweep, tmp_path)
+    config = tiny_config(tmp_path)  # without its records: a run folder alone says whether its run finished
     check_sweep_outputs(config, tmp_path)
 
     # an interrupted run leaves a run folder without completed.json: only that one runs again
@@ -152,10 +167,10 @@ def test_a_local_sweep_runs_resumes_and_plots(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_sweep_keeps_records_that_stand_for_its_runs_once_they_are_gone(tmp_path):
+@pytest.mark.xdist_group("finished-sweep")
+def test_a_sweep_keeps_records_that_stand_for_its_runs_once_they_are_gone(tmp_path, finished_sweep):
+    copy_of(finished_sweep, tmp_path)
     config = tiny_config(tmp_path, records_root=str(tmp_path / "records"))
-    outcome = reproduce.sweep(config, reproduce.plan(config))
-    assert len(outcome["ran"]) == 4 and not outcome["failed"]
     records = sorted(os.path.relpath(p, config.records_root) for p in glob.glob(f"{config.records_root}/**/*.npz",
                                                                                  recursive=True))
     assert records == sorted(f"tiny/ddqn/{preset}/seed-{seed}.npz" for preset in ("cartpole", "cartpole-buffer-500")
