@@ -256,7 +256,7 @@ def trials(study_config) -> list:
 
 
 @pytest.mark.slow
-def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp_path):
+def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp_path, capsys):
     study_config = config(tmp_path, extra="--total-timesteps 3600")
     command = [sys.executable, TUNE, "--study", "tiny", "--presets", "ppo:cartpole", "--seeds", "2", "--trials", "2",
                "--space", "actor-learning-rate=log:1e-4:1e-2", "--extra=--total-timesteps 3600", "--prune-at", "0.5",
@@ -310,12 +310,15 @@ def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp
                           str(tmp_path / "best")], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert ran.returncode == 0, ran.stderr
 
-    # the study has its trials: running it again runs nothing; other settings are refused in one line
-    third = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
-    assert third.returncode == 0 and len(trials(study_config)) == 2 and "trial 2" not in third.stdout
-    changed = subprocess.run(command + ["--seeds", "3"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
-    assert changed.returncode == 2 and changed.stderr.startswith("tune.py: error: study 'tiny' was made with other "
-                                                                 "settings (--seeds was 2)")
+    # the study has its trials: running it again runs nothing; other settings are refused in one line (in this
+    # process: study_config is the command's settings, which a refusal below would show)
+    capsys.readouterr()
+    assert tune.main(study_config) == 0 and len(trials(study_config)) == 2 and "trial 2" not in capsys.readouterr().out
+    with pytest.raises(SystemExit) as changed:
+        tune.main(dataclasses.replace(study_config, seeds=3))
+    err = capsys.readouterr().err
+    assert changed.value.code == 2 and err.count("\n") == 1
+    assert err.startswith("tune.py: error: study 'tiny' was made with other settings (--seeds was 2)")
 
 
 @pytest.mark.slow
