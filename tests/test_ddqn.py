@@ -683,8 +683,9 @@ def test_a_pipelined_run_resumes_from_its_checkpoint(ddqn, tmp_path):
 
 @pytest.mark.slow
 def test_a_killed_pipelined_run_resumes_from_its_checkpoint(tmp_path):
-    assert_a_killed_run_resumes("ddqn", ["cartpole-fast", "--pipeline", "--total-timesteps", "60000",
-                                         "--checkpoint-frequency", "10000"], tmp_path, 60000)
+    # killed at its first checkpoint (step 5000), resumed for the 15000 steps after it
+    assert_a_killed_run_resumes("ddqn", ["cartpole-fast", "--pipeline", "--total-timesteps", "20000",
+                                         "--checkpoint-frequency", "5000"], tmp_path, 20000)
 
 
 def test_the_restored_replay_memory_equals_the_saved_one(ddqn, tmp_path):

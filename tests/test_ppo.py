@@ -638,9 +638,10 @@ def test_a_bad_checkpoint_falls_back_or_is_refused(ppo, tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, pipeline):
-    argv = ["cartpole", "--total-timesteps", "20000", "--update-timesteps", "1000", "--checkpoint-frequency", "3000",
+    # killed at its first checkpoint (step 2000), resumed for the 6 updates after it
+    argv = ["cartpole", "--total-timesteps", "8000", "--update-timesteps", "1000", "--checkpoint-frequency", "2000",
             "--pipeline" if pipeline else "--no-pipeline"]
-    assert_a_killed_run_resumes("ppo", argv, tmp_path, 20000)
+    assert_a_killed_run_resumes("ppo", argv, tmp_path, 8000)
 
 
 @pytest.mark.slow
