@@ -230,13 +230,18 @@ def test_a_file_that_is_not_a_record_is_refused_without_running_it(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["local", RAY])
-def test_a_killed_run_is_resumed_from_its_checkpoint(tmp_path, backend):
+def test_a_killed_sweeps_run_is_resumed_from_its_checkpoint_and_its_lock_taken_over(tmp_path, backend):
     config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1, backend=backend,
                          extra="--total-timesteps 6000 --checkpoint-frequency 1000")
     (job,) = reproduce.plan(config)
     run_dir = kill_after_first_checkpoint("ddqn", job.argv, job.job_dir)  # as a killed sweep leaves it
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    with open(os.path.join(job.job_dir, reproduce.LOCK_FILE), "w") as f:
+        f.write(f"{dead.pid}\n")  # ... with its lock file; the kernel holds no lock on it once its sweep is dead
     outcome = reproduce.sweep(config, [job])
     assert [j.name for j in outcome["ran"]] == ["ddqn:cartpole seed 1"] and not outcome["failed"]
+    assert not outcome["elsewhere"]  # the dead sweep's lock was taken over
     assert run_folders(config) == {job.job_dir: [os.path.basename(run_dir)]}
     with open(os.path.join(run_dir, "completed.json")) as f:
         summary = json.load(f)
@@ -545,22 +550,6 @@ def test_two_sweeps_of_one_name_run_each_run_once(tmp_path):
     assert all(len(runs) == 1 for runs in run_folders(config).values()) and len(run_folders(config)) == 4
     for job_dir in run_folders(config):
         assert open(os.path.join(job_dir, reproduce.LOG_FILE)).read().count("run folder: ") == 1
-
-
-@pytest.mark.slow
-def test_a_lock_left_by_a_dead_sweep_is_taken_over(tmp_path):
-    config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1,
-                         extra="--total-timesteps 6000 --checkpoint-frequency 1000")
-    (job,) = reproduce.plan(config)
-    run_dir = kill_after_first_checkpoint("ddqn", job.argv, job.job_dir)
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    with open(os.path.join(job.job_dir, reproduce.LOCK_FILE), "w") as f:
-        f.write(f"{dead.pid}\n")  # the lock file of a sweep that died; the kernel holds no lock on it
-    outcome = reproduce.sweep(config, [job])
-    assert [j.name for j in outcome["ran"]] == ["ddqn:cartpole seed 1"] and not outcome["elsewhere"]
-    with open(os.path.join(run_dir, "completed.json")) as f:
-        assert json.load(f)["resumed_at_step"] >= 1000  # taken over and resumed from the checkpoint
 
 
 def test_a_job_whose_lock_is_held_is_running_elsewhere(tmp_path):
