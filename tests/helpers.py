@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import functools
 import glob
+import importlib
 import json
 import os
 import re
@@ -461,12 +462,23 @@ def assert_resume_goes_on_as_the_uninterrupted_run(script, make_args, runs_dir, 
     assert resumed["global_step"] == rest["global_step"]
 
 
-def assert_a_killed_run_resumes(name: str, argv: list[str], runs_dir, total: int) -> None:
-    """SIGKILL a run after its first checkpoint and resume it from the shell: it ends at `total`
-    steps, marked done, with its curves continuing."""
+def resume(name: str, argv: list[str], from_shell: bool) -> None:
+    """Run `argv` (a --resume) from the shell, or in this process through the script's own command line
+    and main (eager: the same update, without a compile that the run would pay for here)."""
+    if from_shell:
+        result = run_from_shell(name, *argv, timeout=300)
+        assert result.returncode == 0, result.stderr
+    else:
+        script = importlib.import_module(f"cleanrl_style.{name}")
+        script.main(*script.cli([*argv, "--no-compile"]))
+
+
+def assert_a_killed_run_resumes(name: str, argv: list[str], runs_dir, total: int, from_shell: bool = True) -> None:
+    """SIGKILL a run after its first checkpoint and resume it from the shell (or with `from_shell`
+    False in this process, where the shell's part is another test's): it ends at `total` steps,
+    marked done, with its curves continuing."""
     run_dir = kill_after_first_checkpoint(name, argv, runs_dir)
-    result = run_from_shell(name, *argv, "--resume", run_dir, "--runs-dir", str(runs_dir), timeout=300)
-    assert result.returncode == 0, result.stderr
+    resume(name, [*argv, "--resume", run_dir, "--runs-dir", str(runs_dir)], from_shell)
     with open(os.path.join(run_dir, "completed.json")) as f:
         summary = json.load(f)
     assert summary["global_step"] >= total and summary["resumed_at_step"] < total
@@ -677,11 +689,13 @@ def terminate_run(name: str, argv: list[str], runs_dir, signals: int = 1, group:
 
 
 def assert_a_terminated_run_resumes_where_it_stopped(name: str, argv: list[str], runs_dir, more: int,
-                                                    signals: int = 1, group: bool = False) -> None:
+                                                    signals: int = 1, group: bool = False,
+                                                    from_shell: bool = True) -> None:
     """SIGTERM a run whose checkpoints are far apart: it finishes its vector step (PPO: its rollout
     and update), writes a checkpoint at that step, says in one line where it stopped, which
     checkpoint holds it and how to resume, and exits 143 unfinished, every process gone. Resumed
-    from the shell, it starts at that step (none lost) and goes on for `more` steps."""
+    from the shell with the command it printed (or, with `from_shell` False, in this process), it
+    starts at that step (none lost) and goes on for `more` steps."""
     before = shared_memory_entries()
     returncode, err, run_dir = terminate_run(name, [*argv, "--checkpoint-frequency", "1000000000"], runs_dir, signals,
                                              group)
@@ -694,8 +708,7 @@ def assert_a_terminated_run_resumes_where_it_stopped(name: str, argv: list[str],
     stopped_at = int(found.group(1))
     assert state["global_step"] == stopped_at > 0 and not os.path.exists(os.path.join(run_dir, "completed.json"))
     assert shared_memory_entries() <= before
-    result = run_from_shell(name, "--resume", run_dir, "--total-timesteps", str(stopped_at + more), timeout=300)
-    assert result.returncode == 0, result.stderr
+    resume(name, ["--resume", run_dir, "--total-timesteps", str(stopped_at + more)], from_shell)
     summary = read_completed(run_dir)
     assert summary["resumed_at_step"] == stopped_at and summary["global_step"] >= stopped_at + more
     assert_curves_continue(run_dir, summary["episodes"])

@@ -684,8 +684,9 @@ def test_a_pipelined_run_resumes_from_its_checkpoint(ddqn, tmp_path):
 @pytest.mark.slow
 def test_a_killed_pipelined_run_resumes_from_its_checkpoint(tmp_path):
     # killed at its first checkpoint (step 5000), resumed for the 15000 steps after it
+    # resumed in this process: the serial one below is resumed from the shell
     assert_a_killed_run_resumes("ddqn", ["cartpole-fast", "--pipeline", "--total-timesteps", "20000",
-                                         "--checkpoint-frequency", "5000"], tmp_path, 20000)
+                                         "--checkpoint-frequency", "5000"], tmp_path, 20000, from_shell=False)
 
 
 def test_the_restored_replay_memory_equals_the_saved_one(ddqn, tmp_path):
@@ -858,8 +859,9 @@ def test_a_killed_learner_takes_its_collector_with_it(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
 def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path, pipeline):
+    # resumed from the shell after the serial run, in this process after the pipelined one
     assert_a_terminated_run_resumes_where_it_stopped(
-        "ddqn", ["cartpole-fast", "--pipeline" if pipeline else "--no-pipeline"], tmp_path, 2000)
+        "ddqn", ["cartpole-fast", "--pipeline" if pipeline else "--no-pipeline"], tmp_path, 2000, from_shell=not pipeline)
 
 
 # cartpole-fast's checkpoints grow with its replay memory: about 80 KB at step 1000, 130 KB at

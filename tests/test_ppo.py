@@ -641,7 +641,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, pipeline):
     # killed at its first checkpoint (step 2000), resumed for the 6 updates after it
     argv = ["cartpole", "--total-timesteps", "8000", "--update-timesteps", "1000", "--checkpoint-frequency", "2000",
             "--pipeline" if pipeline else "--no-pipeline"]
-    assert_a_killed_run_resumes("ppo", argv, tmp_path, 8000)
+    assert_a_killed_run_resumes("ppo", argv, tmp_path, 8000, from_shell=not pipeline)  # the pipelined in this process
 
 
 @pytest.mark.slow
@@ -851,8 +851,9 @@ def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path):
                          ids=["async", "split", "two-collectors"])
 def test_sigterm_to_every_process_of_a_pipelined_run_stops_it_the_same_way(tmp_path, layout):
     # as Slurm and systemd send it: the learner, its collectors and their env processes (two async, one split helper)
+    # resumed in this process: the serial run above is resumed from the shell with the command it printed
     assert_a_terminated_run_resumes_where_it_stopped(
-        "ppo", ["cartpole", "--num-envs", "2", *layout, "--pipeline"], tmp_path, 3000, group=True)
+        "ppo", ["cartpole", "--num-envs", "2", *layout, "--pipeline"], tmp_path, 3000, group=True, from_shell=False)
 
 
 def test_a_run_folder_that_can_no_longer_be_written_stops_the_run_in_one_line(ppo, tmp_path, monkeypatch, capsys):

@@ -473,9 +473,10 @@ def test_ctrl_c_stops_the_pipeline_cleanly(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("pipeline", [False, True], ids=["serial", "pipelined"])
 def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path, pipeline):
+    # resumed from the shell after the serial run, in this process after the pipelined one
     assert_a_terminated_run_resumes_where_it_stopped(
         "ppo_continuous", ["--env-id", "Pendulum-v1", "--update-timesteps", "400",
-                           "--pipeline" if pipeline else "--no-pipeline"], tmp_path, 2000)
+                           "--pipeline" if pipeline else "--no-pipeline"], tmp_path, 2000, from_shell=not pipeline)
 
 
 def test_a_bad_checkpoint_falls_back_or_is_refused(ppo_continuous, tmp_path, capsys):
