@@ -44,6 +44,18 @@ class Config:
     """where to write the results (.json and .md are added)"""
     paths: tuple[str, ...] = ()
     """test files or folders to run, relative to the project or absolute (default: all of tests/)"""
+    reference_iterations: int = 10_000_000
+    """additions of the pure-Python loop timed before and after the suites, the machine's speed beside them"""
+
+
+def reference_seconds(iterations: int) -> float:
+    """A pure-Python loop's seconds: one core's speed as the host lends it. The same loop takes from one to
+    nearly two times as long from one hour to the next on a shared host, and the suite with it, so suites
+    timed at unlike speeds do not compare."""
+    start, total = time.perf_counter(), 0
+    for i in range(iterations):
+        total += i
+    return time.perf_counter() - start
 
 
 def time_pytest(flags: list[str]) -> dict:
@@ -63,14 +75,16 @@ def time_pytest(flags: list[str]) -> dict:
 
 def main(config: Config) -> None:
     make_folder("suite_time.py", os.path.dirname(config.output) or ".", "--output")
-    rows = {}
+    rows, before = {}, reference_seconds(config.reference_iterations)
     for name, target in TARGETS.items():
         if target == "test-fast" or config.full:
             rows[name] = time_pytest([*make_flags(target), *config.paths])
             print(f"{name}: {rows[name]['passed']} tests passed in {rows[name]['seconds']:.1f} s", flush=True)
+    reference = {"iterations": config.reference_iterations, "before_s": round(before, 2),
+                 "after_s": round(reference_seconds(config.reference_iterations), 2)}
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     with open(config.output + ".json", "w") as f:
-        json.dump({"machine": machine, "rows": rows}, f, indent=2)
+        json.dump({"machine": machine, "rows": rows, "reference": reference}, f, indent=2)
     command = " ".join(["python benchmarks/suite_time.py", *(["--full"] if config.full else []),
                         *(["--paths", *config.paths] if config.paths else [])])
     lines = ["# The test suite's wall time", "", f"`{command}` on {machine}, nothing else running; each in a "
@@ -79,6 +93,9 @@ def main(config: Config) -> None:
     for name, row in rows.items():
         command = " ".join(["pytest", *(shlex.quote(flag) for flag in make_flags(TARGETS[name]))])
         lines.append(f"| {name} | `make {TARGETS[name]}` (`{command}`) | {row['passed']} | {row['seconds']:.1f} |")
+    lines += ["", f"The machine's speed beside them: a pure-Python loop of {reference['iterations']:,} additions took "
+              f"{reference['before_s']:.2f} s before the suites and {reference['after_s']:.2f} s after (it varies with "
+              "the host's load; compare suites timed at like speeds)."]
     with open(config.output + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")
 

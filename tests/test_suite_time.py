@@ -38,9 +38,12 @@ def test_the_fast_subset_and_the_whole_suite_are_counted_and_written(tmp_path):
     (tests / "test_hand.py").write_text(HAND_BUILT)
     (tests / "conftest.py").write_text('def pytest_configure(config):\n'
                                        '    config.addinivalue_line("markers", "slow: a slow one")\n')
-    suite_time.main(suite_time.Config(full=True, output=str(tmp_path / "times"), paths=(str(tests),)))
+    suite_time.main(suite_time.Config(full=True, output=str(tmp_path / "times"), paths=(str(tests),),
+                                      reference_iterations=1000))
     with open(tmp_path / "times.json") as f:
-        rows = json.load(f)["rows"]
+        written = json.load(f)
+    rows, reference = written["rows"], written["reference"]
+    assert reference["iterations"] == 1000 and reference["before_s"] >= 0 and reference["after_s"] >= 0
     fast, whole = rows["fast subset"], rows["whole suite"]
     assert (fast["passed"], fast["skipped"], whole["passed"], whole["skipped"]) == (2, 1, 3, 1)
     assert fast["seconds"] > 0 and whole["seconds"] > 0
@@ -48,6 +51,8 @@ def test_the_fast_subset_and_the_whole_suite_are_counted_and_written(tmp_path):
     assert f"`python benchmarks/suite_time.py --full --paths {tests}`" in table
     assert "| fast subset | `make test-fast` (`pytest -n auto -m 'not slow'`) | 2 |" in table
     assert "| whole suite | `make test` (`pytest -n auto --dist loadgroup`) | 3 |" in table
+    assert (f"a pure-Python loop of 1,000 additions took {reference['before_s']:.2f} s before the suites and "
+            f"{reference['after_s']:.2f} s after") in table
 
 
 def test_the_flags_are_the_makefiles(tmp_path):
