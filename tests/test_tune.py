@@ -19,7 +19,8 @@ import optuna
 from optuna.trial import TrialState
 
 import tune
-from helpers import ROOT, assert_gone, descendants, write_returns
+from cleanrl_style import ppo
+from helpers import ROOT, assert_gone, command_line, descendants, write_returns
 
 TUNE = os.path.join(ROOT, "benchmarks", "tune.py")
 
@@ -257,8 +258,9 @@ def trials(study_config) -> list:
 
 @pytest.mark.slow
 def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp_path, capsys):
-    study_config = config(tmp_path, extra="--total-timesteps 3600")
-    command = [sys.executable, TUNE, "--study", "tiny", "--presets", "ppo:cartpole", "--seeds", "2", "--trials", "2",
+    # one seed a trial: how a trial's seeds make its value is the hand-built runs' test above (seeds_score)
+    study_config = config(tmp_path, seeds=1, extra="--total-timesteps 3600")
+    command = [sys.executable, TUNE, "--study", "tiny", "--presets", "ppo:cartpole", "--seeds", "1", "--trials", "2",
                "--space", "actor-learning-rate=log:1e-4:1e-2", "--extra=--total-timesteps 3600", "--prune-at", "0.5",
                "--eval-episodes", "2", "--workers", "2", "--parallel-trials", "1", "--runs-root", study_config.runs_root,
                "--output", study_config.output]
@@ -266,16 +268,18 @@ def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp
     study_dir = os.path.join(study_config.runs_root, "tune", "tiny")
     logs = os.path.join(study_dir, "trial-0", "ppo", "cartpole", "seed-*", "log.txt")
     deadline = time.monotonic() + 300
-    try:  # kill it once trial 0's runs paused at half their steps and went on from there
+    try:  # kill it once trial 0's run paused at half its steps and went on from there
         while not glob.glob(logs) or not all("resuming" in open(p).read() for p in glob.glob(logs)):
             assert first.poll() is None and time.monotonic() < deadline, first.stdout.read() if first.poll() else ""
             time.sleep(0.05)
         children = descendants(first.pid)
+        runs = [pid for pid in children if "ppo.py" in command_line(pid)]
         first.kill()
         first.wait()
     finally:
         first.kill()
-    assert_gone(children)  # its runs died with it
+    assert len(runs) == 1, children
+    assert_gone(children)  # its run died with it
     assert [t.state for t in trials(study_config)] == [TrialState.RUNNING]
 
     again = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
@@ -283,16 +287,15 @@ def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp
     assert "trial 0 goes on at stage 2: --actor-learning-rate " in again.stdout
     done = trials(study_config)
     assert [t.state for t in done] == [TrialState.COMPLETE] * 2 and all(len(t.intermediate_values) == 1 for t in done)
-    for path in glob.glob(os.path.join(study_dir, "trial-0", "ppo", "cartpole", "seed-*")):
-        (run_dir,) = glob.glob(os.path.join(path, "*", "completed.json"))
-        summary = json.load(open(run_dir))
+    for trial in done:  # the killed trial, resumed, and the one drawn after it
+        (path,) = glob.glob(os.path.join(study_dir, f"trial-{trial.number}", "ppo", "cartpole", "seed-*", "*",
+                                         "completed.json"))
+        summary = json.load(open(path))
+        assert summary["global_step"] >= 3600 and len(summary["eval_returns"]) == 2
         # the pause comes at the first update at or past step 1800 (an update is 900 vector steps, autoresets left out)
-        assert summary["global_step"] >= 3600 and 1800 <= summary["resumed_at_step"] < 2700
-        assert len(summary["eval_returns"]) == 2
-    # the value is the IQM over its two seeds of their evaluations: with two, their mean
-    evaluations = [np.mean(json.load(open(p))["eval_returns"])
-                   for p in glob.glob(os.path.join(study_dir, "trial-1", "*", "*", "seed-*", "*", "completed.json"))]
-    assert done[1].value == pytest.approx(np.mean(evaluations))
+        assert 1800 <= summary["resumed_at_step"] < 2700
+        # a trial's value is its seed's evaluation: the mean of its episodes
+        assert trial.value == pytest.approx(np.mean(summary["eval_returns"]))
 
     out = study_config.output
     assert sorted(os.listdir(out)) == ["optimization_history.png", "parallel_coordinate.png", "param_importances.png",
@@ -305,10 +308,12 @@ def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp
     rows = [line for line in open(os.path.join(out, "table.md")).read().splitlines() if line.startswith("| ")]
     assert len(rows) == 1 + 2  # the header and a row a trial
     assert "Pruners, by trial: median: 0-1." in report  # each trial kept the pruner it ran under
-    # the report's command line runs as it stands (a shorter budget for the test)
-    ran = subprocess.run([sys.executable, *line.split()[1:], "--total-timesteps", "300", "--runs-dir",
-                          str(tmp_path / "best")], capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert ran.returncode == 0, ran.stderr
+    # the report's command line runs as it stands, through ppo.py's own command line (a shorter budget here;
+    # a script run from the shell is the runs' above)
+    script, *argv = line.split()[1:]
+    assert script == "cleanrl_style/ppo.py"
+    summary = ppo.main(*ppo.cli([*argv, "--total-timesteps", "300", "--no-compile", "--runs-dir", str(tmp_path / "best")]))
+    assert summary["global_step"] >= 300
 
     # the study has its trials: running it again runs nothing; other settings are refused in one line (in this
     # process: study_config is the command's settings, which a refusal below would show)
@@ -318,7 +323,7 @@ def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp
         tune.main(dataclasses.replace(study_config, seeds=3))
     err = capsys.readouterr().err
     assert changed.value.code == 2 and err.count("\n") == 1
-    assert err.startswith("tune.py: error: study 'tiny' was made with other settings (--seeds was 2)")
+    assert err.startswith("tune.py: error: study 'tiny' was made with other settings (--seeds was 1)")
 
 
 @pytest.mark.slow
