@@ -232,7 +232,7 @@ def test_a_file_that_is_not_a_record_is_refused_without_running_it(tmp_path):
 @pytest.mark.parametrize("backend", ["local", RAY])
 def test_a_killed_sweeps_run_is_resumed_from_its_checkpoint_and_its_lock_taken_over(tmp_path, backend):
     config = tiny_config(tmp_path, presets=["ddqn:cartpole"], seeds=1, backend=backend,
-                         extra="--total-timesteps 6000 --checkpoint-frequency 1000")
+                         extra="--total-timesteps 3000 --checkpoint-frequency 1000")
     (job,) = reproduce.plan(config)
     run_dir = kill_after_first_checkpoint("ddqn", job.argv, job.job_dir)  # as a killed sweep leaves it
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
@@ -245,7 +245,7 @@ def test_a_killed_sweeps_run_is_resumed_from_its_checkpoint_and_its_lock_taken_o
     assert run_folders(config) == {job.job_dir: [os.path.basename(run_dir)]}
     with open(os.path.join(run_dir, "completed.json")) as f:
         summary = json.load(f)
-    assert summary["global_step"] == 6000 and 1000 <= summary["resumed_at_step"] < 6000
+    assert summary["global_step"] == 3000 and 1000 <= summary["resumed_at_step"] < 3000
     assert_curves_continue(run_dir, summary["episodes"])
     with open(os.path.join(job.job_dir, reproduce.LOG_FILE)) as f:
         assert f"resuming {run_dir if backend == 'local' else ''}" in f.read()
@@ -275,7 +275,14 @@ def test_a_ray_sweep_runs_the_same_jobs_and_returns_their_files(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
+@pytest.mark.xdist_group("finished-sweep")
+def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys, finished_sweep):
+    # the finished sweep with its buffer-500 runs cut off (no completed.json), to run again with a broken script
+    copy_of(finished_sweep, tmp_path)
+    config = tiny_config(tmp_path)
+    for job_dir, (run,) in run_folders(config).items():
+        if "cartpole-buffer-500" in job_dir:
+            os.remove(os.path.join(job_dir, run, "completed.json"))
     scripts = tmp_path / "scripts"
     scripts.mkdir()
     source = open(os.path.join(reproduce.SCRIPTS_DIR, "ddqn.py")).read()
@@ -285,7 +292,7 @@ def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
     (scripts / "ddqn.py").write_text(broken)
     config = tiny_config(tmp_path, scripts_dir=str(scripts))
     outcome = reproduce.sweep(config, reproduce.plan(config))
-    assert len(outcome["ran"]) == 2
+    assert not outcome["ran"] and len(outcome["skipped"]) == 2
     # listed in the sweep's order, whichever of the two parallel runs failed first
     assert [(job.name, code) for job, code, _ in outcome["failed"]] == [("ddqn:cartpole-buffer-500 seed 1", 1),
                                                                         ("ddqn:cartpole-buffer-500 seed 2", 1)]
@@ -299,6 +306,7 @@ def test_a_failed_run_is_reported_with_its_log_and_runs_again(tmp_path, capsys):
     outcome = reproduce.sweep(config, reproduce.plan(config))
     assert [job.name for job in outcome["ran"]] == ["ddqn:cartpole-buffer-500 seed 1", "ddqn:cartpole-buffer-500 seed 2"]
     assert len(outcome["skipped"]) == 2 and not outcome["failed"]
+    check_sweep_outputs(config, tmp_path)  # the runs that ran again are whole runs, one folder each
 
 
 class LastFirstBackend:
@@ -532,8 +540,9 @@ def outcome_counts(stdout: str) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_two_sweeps_of_one_name_run_each_run_once(tmp_path):
+    # each sweep locks every job it will run before its first run starts: how long a run lasts is not what decides
     command = sweep_command(tmp_path, "--sweep", "twice", "--presets", *TINY, "--seeds", "2", "--workers", "1",
-                            "--extra=--total-timesteps 3000")
+                            f"--extra={TINY_FLAGS}")
     sweeps = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
     try:
         results = [sweep.communicate(timeout=300) for sweep in sweeps]
