@@ -3,7 +3,6 @@ passes."""
 
 import importlib
 import os
-import subprocess
 import sys
 from dataclasses import dataclass
 
@@ -13,7 +12,7 @@ import torch
 
 from cleanrl_style.plumbing import checks
 from cleanrl_style.plumbing.cli import RunFlags
-from helpers import COUNTING_ENV_ID, ROOT
+from helpers import COUNTING_ENV_ID, assert_cli_error
 
 
 @dataclass
@@ -97,14 +96,12 @@ def test_cuda_is_refused_where_torch_sees_none(monkeypatch):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present: --cuda trains (the test below)")
-@pytest.mark.slow  # a process of its own, which imports torch
 @pytest.mark.parametrize("script", ["ddqn", "ppo", "ppo_continuous"])
-def test_cuda_without_a_gpu_is_one_line_and_exit_2(script):
-    result = subprocess.run([sys.executable, os.path.join(ROOT, "cleanrl_style", f"{script}.py"), "--cuda"],
-                            capture_output=True, text=True)
-    assert result.returncode == 2 and "Traceback" not in result.stderr
-    assert result.stderr.strip().splitlines()[-1].endswith("--cuda: torch sees no CUDA device here; --no-cuda trains "
-                                                           "on the CPU")
+def test_cuda_without_a_gpu_is_one_line_and_exit_2(script, capsys):
+    # through the script's own command line, in this process: the refusal is check_run_flags' ValueError, which
+    # the shell sees as the same one line and exit 2 (test_ddqn's unknown env id from the shell)
+    assert_cli_error(importlib.import_module(f"cleanrl_style.{script}"), ["--cuda"],
+                     "--cuda: torch sees no CUDA device here; --no-cuda trains on the CPU", capsys)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here: --cuda is refused (the test above)")

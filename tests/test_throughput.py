@@ -14,12 +14,13 @@ from cleanrl_style.plumbing import processes
 @pytest.mark.slow
 def test_quick_mode_writes_the_table_the_csv_and_the_plot(tmp_path):
     output = str(tmp_path / "throughput")
-    rows = throughput.main(throughput.Config(quick=True, vector_modes=["sync", "native"], output=output))
+    # two envs alone (quick mode's default is 1 and 2): a vector of more than one env, in every layout
+    rows = throughput.main(throughput.Config(quick=True, vector_modes=["sync", "native"], num_envs=[2], output=output))
     with open(output + ".csv") as f:
         written = list(csv.DictReader(f))
     # native exists for CartPole only, so BipedalWalker has sync rows alone
     expected = {(case, mode, n, pipeline) for case in throughput.QUICK_CASES for mode in ("sync", "native")
-                for n in (1, 2) for pipeline in (False, True) if mode == "sync" or "cartpole" in case}
+                for n in (2,) for pipeline in (False, True) if mode == "sync" or "cartpole" in case}
     assert {(row["case"], row["vector_mode"], int(row["num_envs"]), row["pipeline"] == "True")
             for row in written} == expected
     assert len(rows) == len(written)
@@ -36,7 +37,7 @@ def test_quick_mode_writes_the_table_the_csv_and_the_plot(tmp_path):
     table = open(output + ".md").read()
     assert "| ddqn:cartpole | CartPole-v1 | native | 2 | no |" in table and "full/bare" in table
     assert "| ppo:cartpole | CartPole-v1 | sync | 2 | yes |" in table
-    assert "| ddqn:cartpole | CartPole-v1 | sync | 1 | yes |" in table
+    assert "| ddqn:cartpole | CartPole-v1 | sync | 2 | yes |" in table
     assert os.path.getsize(output + ".png") > 10_000
 
 
