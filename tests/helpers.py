@@ -727,10 +727,11 @@ def file_size_limit(limit: int):
 
 
 def assert_a_full_disk_stops_the_run_keeping_the_checkpoint_before(name: str, argv: list[str], runs_dir,
-                                                                  limit: int) -> None:
+                                                                  limit: int, from_shell: bool = True) -> None:
     """Run a script whose checkpoints grow, with files limited to `limit` bytes, so that a later
     checkpoint cannot be written: the run stops in one line naming the step and the checkpoint kept,
-    with no partial file left, exit status 1 and every process gone; the kept checkpoint resumes."""
+    with no partial file left, exit status 1 and every process gone; the kept checkpoint resumes
+    (from the shell, or with `from_shell` False in this process: see `resume`)."""
     process = subprocess.Popen(
         [sys.executable, os.path.join(ROOT, "cleanrl_style", f"{name}.py"), *argv, "--runs-dir", str(runs_dir)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=file_size_limit(limit))
@@ -744,6 +745,5 @@ def assert_a_full_disk_stops_the_run_keeping_the_checkpoint_before(name: str, ar
     assert not glob.glob(os.path.join(run_dir, "*.partial")) and not os.path.exists(os.path.join(run_dir, "completed.json"))
     assert_gone(processes_mentioning(str(runs_dir)))  # the collector and the env processes too
     kept, _ = read_checkpoint(run_dir, f"{name}.py")
-    result = run_from_shell(name, "--resume", run_dir, timeout=300)
-    assert result.returncode == 0, result.stderr
+    resume(name, ["--resume", run_dir], from_shell)
     assert read_completed(run_dir)["resumed_at_step"] == kept["global_step"]

@@ -871,7 +871,8 @@ def test_sigterm_checkpoints_at_the_step_it_stopped_and_resumes_there(tmp_path, 
 def test_a_full_disk_stops_the_run_keeping_the_checkpoint_before(tmp_path, pipeline):
     assert_a_full_disk_stops_the_run_keeping_the_checkpoint_before(
         "ddqn", ["cartpole-fast", "--total-timesteps", "3000", "--checkpoint-frequency", "1000",
-                 "--pipeline" if pipeline else "--no-pipeline"], tmp_path, limit=100_000)
+                 "--pipeline" if pipeline else "--no-pipeline"], tmp_path, limit=100_000,
+        from_shell=not pipeline)  # the pipelined run's resume in this process: the serial one's is from the shell
 
 
 @pytest.mark.slow
