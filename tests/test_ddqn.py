@@ -715,8 +715,9 @@ def test_resuming_with_other_flags_names_the_flag(ddqn, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
+    # resumed in this process: a resume from the shell is the SIGTERMed serial run's, with the command it prints
     assert_a_killed_run_resumes("ddqn", ["cartpole", "--total-timesteps", "6000", "--checkpoint-frequency", "1000"],
-                                tmp_path, 6000)
+                                tmp_path, 6000, from_shell=False)
 
 
 def test_an_infinite_reward_stops_the_run_naming_the_step(ddqn, tmp_path, capsys):

@@ -641,7 +641,8 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path, pipeline):
     # killed at its first checkpoint (step 2000), resumed for the 6 updates after it
     argv = ["cartpole", "--total-timesteps", "8000", "--update-timesteps", "1000", "--checkpoint-frequency", "2000",
             "--pipeline" if pipeline else "--no-pipeline"]
-    assert_a_killed_run_resumes("ppo", argv, tmp_path, 8000, from_shell=not pipeline)  # the pipelined in this process
+    # resumed in this process: a resume from the shell is the SIGTERMed serial run's, with the command it prints
+    assert_a_killed_run_resumes("ppo", argv, tmp_path, 8000, from_shell=False)
 
 
 @pytest.mark.slow

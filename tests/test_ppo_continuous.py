@@ -375,7 +375,8 @@ def test_a_resumed_run_goes_on_as_the_uninterrupted_one(ppo_continuous, tmp_path
 def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     argv = ["--env-id", "Pendulum-v1", "--max-episode-steps", "200", "--update-timesteps", "800", "--total-timesteps",
             "6000", "--checkpoint-frequency", "1600"]
-    assert_a_killed_run_resumes("ppo_continuous", argv, tmp_path, 6000)
+    # resumed in this process: a resume from the shell is the SIGTERMed serial run's, with the command it prints
+    assert_a_killed_run_resumes("ppo_continuous", argv, tmp_path, 6000, from_shell=False)
 
 
 @pytest.mark.parametrize("learn_std", [False, True], ids=["scheduled-std", "learned-std"])
