@@ -112,6 +112,10 @@ CARTPOLE = Args()  # the defaults are the report's best CartPole setting
 LUNARLANDER = Args(env_id="LunarLander-v3", max_episode_steps=2000, total_episodes=1000, learning_rate=1e-4,
                    batch_size=64, buffer_size=2000, target_network_frequency=40, train_frequency=4,
                    learning_starts=10_000, epsilon_decay=0.99)
+LUNARLANDER_FAST = dataclasses.replace(LUNARLANDER, num_envs=8, hidden_size=256, learning_rate=5e-4, batch_size=128,
+                                       buffer_size=50_000, target_network_frequency=250, train_frequency=4,
+                                       learning_starts=5000, epsilon_decay=0.98, end_e=0.05, total_episodes=100_000,
+                                       total_timesteps=300_000)
 
 PRESETS: dict[str, Preset] = named("ddqn", {
     "cartpole": Preset(
@@ -140,9 +144,14 @@ PRESETS: dict[str, Preset] = named("ddqn", {
                                         dataclasses.replace(LUNARLANDER, train_frequency=12)),
     "lunarlander-fast": Preset(
         "beyond the report: 8 envs, a wider network, a 50k buffer, batches of 128; reaches 200 in 300k steps",
-        dataclasses.replace(LUNARLANDER, num_envs=8, hidden_size=256, learning_rate=5e-4, batch_size=128,
-                            buffer_size=50_000, target_network_frequency=250, train_frequency=4, learning_starts=5000,
-                            epsilon_decay=0.98, end_e=0.05, total_episodes=100_000, total_timesteps=300_000),
+        LUNARLANDER_FAST, **BEYOND),
+    # the values as the study drew them, which its finalists and confirmation runs used
+    "lunarlander-fast-tuned": Preset(
+        "beyond the report: lunarlander-fast with the flags of trial 0 of the study ddqn-lunarlander-tuned-narrow "
+        "(500k steps, f=2, lr 1.31e-3 annealed, a 100k buffer, epsilon to 0.02, clip 1.0)",
+        dataclasses.replace(LUNARLANDER_FAST, total_timesteps=500_000, train_frequency=2,
+                            learning_rate=0.001313105712000115, anneal_lr=True, buffer_size=100_000,
+                            epsilon_decay=0.9878797341593105, end_e=0.02, max_grad_norm=1.0),
         **BEYOND),
     # one change each to the report's LunarLander setting, to find what keeps it from learning
     **{key: Preset(f"beyond the report (diagnosis): the best LunarLander setting with {change}",

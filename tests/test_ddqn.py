@@ -501,7 +501,8 @@ def test_report_presets_parse_to_the_reports_values(ddqn, preset):
 
 
 def test_every_preset_is_known_and_valid(ddqn):
-    assert set(ddqn.PRESETS) == set(REPORT_PRESETS) | {"cartpole-fast", "lunarlander-fast"} | set(DIAGNOSES)
+    assert set(ddqn.PRESETS) == set(REPORT_PRESETS) | {"cartpole-fast", "lunarlander-fast", "lunarlander-fast-tuned"} | set(
+        DIAGNOSES)
     assert_presets_are_valid(ddqn, "ddqn")
     assert {name for name, preset in ddqn.PRESETS.items() if preset.from_report} == set(REPORT_PRESETS)
 

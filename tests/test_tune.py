@@ -8,6 +8,7 @@ import importlib
 import json
 import math
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -147,10 +148,12 @@ def test_the_best_trial_becomes_a_preset_entry():
 
 
 # (script, tuned preset, the preset it tunes, study, trial): each adopted after its confirmation on seeds 1-5
-TUNED_PRESETS = [("ppo", "lunarlander-fast-tuned", "lunarlander-fast", "ppo-lunarlander-fast", 18)]
+TUNED_PRESETS = [("ppo", "lunarlander-fast-tuned", "lunarlander-fast", "ppo-lunarlander-fast", 18),
+                 ("ddqn", "lunarlander-fast-tuned", "lunarlander-fast", "ddqn-lunarlander-tuned-narrow", 0)]
 
 
-@pytest.mark.parametrize("script, tuned, preset, study_name, number", TUNED_PRESETS, ids=[t[1] for t in TUNED_PRESETS])
+@pytest.mark.parametrize("script, tuned, preset, study_name, number", TUNED_PRESETS,
+                         ids=[f"{t[0]}-{t[1]}" for t in TUNED_PRESETS])
 @pytest.mark.slow
 def test_a_tuned_preset_is_its_preset_with_the_flags_of_its_studys_trial(script, tuned, preset, study_name, number):
     folder = os.path.join(ROOT, "benchmarks", "results", "tuning", study_name)
@@ -159,7 +162,8 @@ def test_a_tuned_preset_is_its_preset_with_the_flags_of_its_studys_trial(script,
     assert trial.state == TrialState.COMPLETE
     dimensions = tune.check_space(tune.read_space_file(os.path.join(folder, "space.txt")), [(script, preset)], [])
     module = importlib.import_module(f"cleanrl_style.{script}")
-    drawn, _ = module.cli([preset, *tune.trial_argv(dimensions, trial.params)])
+    extra = shlex.split(study.user_attrs["settings"]["extra"])  # the flags every trial of the study ran with
+    drawn, _ = module.cli([preset, *extra, *tune.trial_argv(dimensions, trial.params)])
     adopted, _ = module.cli([tuned])
     assert dataclasses.replace(adopted, exp_name=drawn.exp_name) == drawn
 
