@@ -162,7 +162,9 @@ class ProcessTree:
                             threads[task] = (int(fields[0]) / 1e9, int(fields[1]) / 1e9)
             except OSError:  # it ended since it was listed
                 continue
-            role = "main" if pid == me else read_text(f"/proc/{pid}/comm") or "env worker"
+            role = "main" if pid == me else read_text(f"/proc/{pid}/comm")
+            if role is None:  # it ended since its threads were read: its name is gone, not changed
+                continue
             role = role if role in ROLES else "env worker"  # a child of the forked process or of gymnasium's
             points = self.samples.get(pid, (role, []))[1]
             # a thread that ended keeps its last seconds: the process's sums never go back

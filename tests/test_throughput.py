@@ -87,3 +87,21 @@ def test_a_process_that_did_not_live_through_the_window_is_left_out():
     # the interpolation holds its first sample: nothing ran)
     assert rows[1]["count"] == 2 and rows[1]["cores"] == pytest.approx(1.85)
     assert rows[1]["on_core"] == pytest.approx(0.925)
+
+
+def test_a_process_that_ends_between_two_reads_keeps_its_name(monkeypatch):
+    # its threads were read, then it was reaped before its comm was: that sample is dropped, not renamed
+    helper = processes.Worker("env helper", sleep)
+    try:
+        comm = f"/proc/{helper.process.pid}/comm"
+        while throughput.read_text(comm) != "env helper":  # it names itself once forked
+            time.sleep(0.01)
+        tree = throughput.ProcessTree()
+        tree.sample(None)
+        read = throughput.read_text
+        monkeypatch.setattr(throughput, "read_text", lambda path: None if path == comm else read(path))
+        tree.sample(None)
+    finally:
+        helper.close()
+    role, points = tree.samples[helper.process.pid]
+    assert role == "env helper" and len(points) == 1
