@@ -110,6 +110,9 @@ class Config:
     """the median pruner prunes no trial at a --prune-at fraction below this (its value is still reported)"""
     sampler_seed: int = 0
     """seed of the TPE sampler"""
+    enqueue: list[str] = field(default_factory=list)
+    """FLAG=VALUE pairs the study's next trial takes before the sampler draws the rest (a known setting to
+    start from; once: a trial with these values already in the study is not queued again)"""
     score_ranges: list[str] = field(default_factory=list)
     """ENV=LOW:HIGH for the normalised score (default: a random policy's return and the env's reward threshold)"""
     workers: int = os.cpu_count() or 1
@@ -269,6 +272,38 @@ def sample(trial, dimensions: list[Dimension]) -> dict:
         else:
             values[d.flag] = trial.suggest_categorical(d.flag, list(d.values))
     return values
+
+
+def enqueued_values(entries: list[str], dimensions: list[Dimension]) -> dict:
+    """'FLAG=VALUE' entries as the trial parameters they fix; ValueError for a flag outside the space
+    or a value outside its range."""
+    by_flag, values = {d.flag: d for d in dimensions}, {}
+    for entry in entries:
+        name, sep, text = (part.strip() for part in entry.partition("="))
+        dimension = by_flag.get(name.removeprefix("--"))
+        if not sep or dimension is None:
+            raise ValueError(f"--enqueue {entry}: not FLAG=VALUE with FLAG one of the space's")
+        if dimension.boolean:
+            value = {"true": True, "false": False}.get(text)
+        elif dimension.kind == "cat":
+            value = number_or_text(text)
+        else:
+            try:
+                value = int(text) if dimension.kind == "int" else float(text)
+            except ValueError:
+                value = None
+        inside = value in dimension.values if dimension.kind == "cat" else \
+            value is not None and dimension.low <= value <= dimension.high
+        if not inside:
+            raise ValueError(f"--enqueue {entry}: outside the space's --{dimension.flag}")
+        values[dimension.flag] = value
+    return values
+
+
+def enqueue(study, config: Config, dimensions: list[Dimension]) -> None:
+    """Queue --enqueue's values as the study's next trial, unless a trial of the study has them already."""
+    if config.enqueue:
+        study.enqueue_trial(enqueued_values(config.enqueue, dimensions), skip_if_exists=True)
 
 
 def trial_argv(dimensions: list[Dimension], values: dict) -> list[str]:
@@ -867,7 +902,9 @@ def checked(config: Config) -> tuple[list[tuple[str, str]], list[Dimension]]:
         if refusal:
             raise ValueError(f"{script}.py {preset} refuses --extra='{config.extra}' ({refusal.split(': error: ')[-1]})")
     parse_score_ranges(config.score_ranges)
-    return cases, check_space(space_entries(config), cases, extra)
+    dimensions = check_space(space_entries(config), cases, extra)
+    enqueued_values(config.enqueue, dimensions)
+    return cases, dimensions
 
 
 def space_entries(config: Config) -> list[str]:
@@ -900,6 +937,7 @@ def main(config: Config, make_backend: Callable | None = None) -> int:
         study = open_study(config)
         with refusals("tune.py"):
             keep_settings(study, config, space_entries(config))
+        enqueue(study, config, dimensions)
         started = time.perf_counter()
         try:
             outcome = Tuner(config, cases, dimensions, study, make_backend).run()

@@ -83,6 +83,8 @@ BAD_INPUTS = [
     (dict(prune_from=1.0), "--prune-from takes a fraction from 0 to below 1, got 1"),
     (dict(prune_from=0.5, pruner="hyperband"), "--prune-from is the median pruner's; --pruner hyperband does not"),
     (dict(score_ranges=["CartPole-v1=5:1"]), "--score-ranges CartPole-v1=5:1: LOW must be below HIGH"),
+    (dict(enqueue=["gamma=0.99"]), "--enqueue gamma=0.99: not FLAG=VALUE with FLAG one of the space's"),
+    (dict(enqueue=["actor-learning-rate=0.1"]), "--enqueue actor-learning-rate=0.1: outside the space's"),
 ]
 
 
@@ -175,6 +177,31 @@ def test_a_study_keeps_its_settings(tmp_path):
     tune.keep_settings(study, config(tmp_path), ["actor-learning-rate=log:1e-4:1e-2"])  # the same: fine
     with pytest.raises(ValueError, match=r"^study 'tiny' was made with other settings \(--seeds was 2; --space was "):
         tune.keep_settings(study, config(tmp_path, seeds=3), ["ent-coef=float:0:0.1"])
+
+
+def test_enqueued_values_are_the_spaces_types_inside_its_ranges():
+    dimensions = tune.check_space(["ent-coef=float:0:0.1", "update-epochs=int:2:8", "gamma=cat:0.99,0.999",
+                                   "norm-adv=cat:true,false"], [("ppo", "cartpole")], [])
+    assert tune.enqueued_values(["--ent-coef=0.05", "update-epochs=4", "gamma=0.999", "norm-adv=false"],
+                                dimensions) == {"ent-coef": 0.05, "update-epochs": 4, "gamma": 0.999, "norm-adv": False}
+    for entry in ("ent-coef=0.2", "update-epochs=four", "gamma=0.9", "norm-adv=0", "ent-coef"):
+        with pytest.raises(ValueError, match=f"^--enqueue {entry}: "):
+            tune.enqueued_values([entry], dimensions)
+
+
+def test_the_enqueued_setting_is_the_next_trial_once_and_the_sampler_draws_the_rest(tmp_path):
+    dimensions = tune.check_space(["ent-coef=float:0:0.1", "gamma=cat:0.99,0.999"], [("ppo", "cartpole")], [])
+    study_config = config(tmp_path, enqueue=["gamma=0.999"])
+    study = tune.open_study(study_config)
+    tune.enqueue(study, study_config, dimensions)
+    tune.enqueue(study, study_config, dimensions)  # a second invocation: queued already
+    assert [t.state for t in study.trials] == [TrialState.WAITING]
+    trial = study.ask()
+    values = tune.sample(trial, dimensions)
+    assert trial.number == 0 and values["gamma"] == 0.999 and 0 <= values["ent-coef"] <= 0.1
+    study.tell(trial, 1.0)
+    tune.enqueue(tune.open_study(study_config), study_config, dimensions)  # it ran: not queued again
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE]
 
 
 @pytest.mark.slow
