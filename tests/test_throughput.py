@@ -51,12 +51,21 @@ def sleep(connection, control):
         time.sleep(0.01)
 
 
+def wait_until_named(*workers, timeout: float = 30) -> None:
+    """A worker names itself once forked (prctl): on a loaded machine that can take a while."""
+    deadline = time.monotonic() + timeout
+    for worker in workers:
+        while throughput.read_text(f"/proc/{worker.process.pid}/comm") != worker.process.name:
+            assert time.monotonic() < deadline, f"{worker.process.name} never named itself"
+            time.sleep(0.01)
+
+
 @pytest.mark.slow
 def test_the_breakdown_tells_a_busy_process_from_a_blocked_one_by_its_name():
     # a spinning "collector" and a sleeping "env helper" beside this process, which sleeps too
     with throughput.ProcessTree(interval=0.02) as tree:
         busy, idle = processes.Worker("collector", spin), processes.Worker("env helper", sleep)
-        time.sleep(0.3)  # both have named themselves
+        wait_until_named(busy, idle)
         start = time.time()
         time.sleep(1.0)
         end = time.time()
@@ -93,9 +102,8 @@ def test_a_process_that_ends_between_two_reads_keeps_its_name(monkeypatch):
     # its threads were read, then it was reaped before its comm was: that sample is dropped, not renamed
     helper = processes.Worker("env helper", sleep)
     try:
+        wait_until_named(helper)
         comm = f"/proc/{helper.process.pid}/comm"
-        while throughput.read_text(comm) != "env helper":  # it names itself once forked
-            time.sleep(0.01)
         tree = throughput.ProcessTree()
         tree.sample(None)
         read = throughput.read_text
