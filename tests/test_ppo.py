@@ -882,11 +882,11 @@ def test_a_run_folder_that_can_no_longer_be_written_stops_the_run_in_one_line(pp
 
 @pytest.mark.slow
 def test_an_event_file_that_cannot_grow_stops_the_run_in_one_line(tmp_path):
-    # files held under 40 KB: TensorBoard's writer thread fails on the event file after about 20k
+    # files held under 20 KB: TensorBoard's writer thread fails on the event file after about 5k
     # steps; the loop gets the error at its next log and ends in one line, with no thread's traceback
     process = subprocess.run([sys.executable, os.path.join(ROOT, "cleanrl_style", "ppo.py"), "cartpole", "--runs-dir",
                               str(tmp_path), "--total-timesteps", "300000", "--checkpoint-frequency", "0"],
-                             capture_output=True, text=True, timeout=300, preexec_fn=file_size_limit(40_000))
+                             capture_output=True, text=True, timeout=300, preexec_fn=file_size_limit(20_000))
     assert process.returncode == 1 and "Traceback" not in process.stderr, process.stderr
     line = process.stderr.strip().splitlines()[-1]
     assert re.fullmatch(r"cannot write the run folder at step \d+ \(File too large\); no checkpoint was written", line)
