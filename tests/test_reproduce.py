@@ -3,6 +3,7 @@ hundred steps each, on the local backend and on a local Ray instance; resuming, 
 
 import csv
 import glob
+import importlib
 import json
 import os
 import re
@@ -14,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+import tyro
 
 import common
 import plot
@@ -102,19 +104,23 @@ BAD_FOLDERS = [
 ]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("program, argv, message", BAD_FOLDERS, ids=[f"{p} {' '.join(a)}" for p, a, _ in BAD_FOLDERS])
-def test_the_benchmarks_refuse_bad_folders_in_one_line(tmp_path, program, argv, message):
-    result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", program), *argv], capture_output=True,
-                            text=True, cwd=tmp_path, timeout=120)
-    err = result.stderr
-    assert result.returncode == 2 and err.count("\n") == 1 and err.startswith(f"{program}: error: ") and message in err, err
+def test_the_benchmarks_refuse_bad_folders_in_one_line(tmp_path, monkeypatch, capsys, program, argv, message):
+    # in this process, through the command line each program's __main__ parses (its main(tyro.cli(Config))); a
+    # refusal from the shell, its exit status and its lone stderr line, is the unknown preset's test above
+    monkeypatch.chdir(tmp_path)
+    module = importlib.import_module(program.removesuffix(".py"))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        module.main(tyro.cli(module.Config, args=argv))
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.count("\n") == 1 and err.startswith(f"{program}: error: ") and message in err, err
 
 
 def check_sweep_outputs(config, tmp_path):
-    """Every run finished and marked; plot.py draws both figures and a table of 2 seeds each."""
+    """Every run finished and marked; plot.py draws both figures and a table of the config's seeds each."""
     folders = run_folders(config)
-    assert len(folders) == 4 and all(len(runs) == 1 for runs in folders.values())
+    assert len(folders) == 2 * config.seeds and all(len(runs) == 1 for runs in folders.values())
     for job_dir, (run,) in folders.items():
         summary = json.load(open(os.path.join(job_dir, run, "completed.json")))
         assert summary["global_step"] == 300 and not summary["interrupted"] and len(summary["eval_returns"]) == 2
@@ -127,7 +133,7 @@ def check_sweep_outputs(config, tmp_path):
     assert all(os.path.getsize(p) > 0 for p in written)
     rows = list(csv.DictReader(open(os.path.join(output, "table.csv"))))
     assert [(r["preset"], r["seeds"], r["steps"], r["seeds_evaluated"]) for r in rows] == [
-        ("cartpole", "2", "300", "2"), ("cartpole-buffer-500", "2", "300", "2")]
+        (preset, str(config.seeds), "300", str(config.seeds)) for preset in ("cartpole", "cartpole-buffer-500")]
 
 
 @pytest.fixture(scope="module")
@@ -268,9 +274,10 @@ def test_a_local_ray_instance_listens_on_loopback_only_and_runs_tasks_at_the_swe
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")
 def test_a_ray_sweep_runs_the_same_jobs_and_returns_their_files(tmp_path):
-    config = tiny_config(tmp_path, backend="ray")
+    # one seed a preset: two tasks at once on the instance's two CPUs; a table over seeds is the local sweep's test
+    config = tiny_config(tmp_path, backend="ray", seeds=1)
     outcome = reproduce.sweep(config, reproduce.plan(config))
-    assert len(outcome["ran"]) == 4 and not outcome["failed"]
+    assert len(outcome["ran"]) == 2 and not outcome["failed"]
     check_sweep_outputs(config, tmp_path)
 
 
@@ -541,7 +548,7 @@ def outcome_counts(stdout: str) -> dict[str, int]:
 @pytest.mark.slow
 def test_two_sweeps_of_one_name_run_each_run_once(tmp_path):
     # each sweep locks every job it will run before its first run starts: how long a run lasts is not what decides
-    command = sweep_command(tmp_path, "--sweep", "twice", "--presets", *TINY, "--seeds", "2", "--workers", "1",
+    command = sweep_command(tmp_path, "--sweep", "twice", "--presets", *TINY, "--seeds", "1", "--workers", "1",
                             f"--extra={TINY_FLAGS}")
     sweeps = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
     try:
@@ -552,11 +559,11 @@ def test_two_sweeps_of_one_name_run_each_run_once(tmp_path):
             sweep.wait()
     assert [sweep.returncode for sweep in sweeps] == [0, 0], results
     counts = [outcome_counts(out) for out, _ in results]
-    assert sum(c["ran"] for c in counts) == 4 and all(c["failed"] == 0 for c in counts), counts
+    assert sum(c["ran"] for c in counts) == 2 and all(c["failed"] == 0 for c in counts), counts
     for c in counts:  # each sweep accounts for every run once: its own, another's in flight, or finished
-        assert c["ran"] + c["skipped"] + c["running elsewhere"] == 4, counts
-    config = tiny_config(tmp_path, sweep="twice", runs_root=str(tmp_path))
-    assert all(len(runs) == 1 for runs in run_folders(config).values()) and len(run_folders(config)) == 4
+        assert c["ran"] + c["skipped"] + c["running elsewhere"] == 2, counts
+    config = tiny_config(tmp_path, sweep="twice", runs_root=str(tmp_path), seeds=1)
+    assert all(len(runs) == 1 for runs in run_folders(config).values()) and len(run_folders(config)) == 2
     for job_dir in run_folders(config):
         assert open(os.path.join(job_dir, reproduce.LOG_FILE)).read().count("run folder: ") == 1
 

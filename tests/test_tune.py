@@ -361,8 +361,10 @@ def test_a_tiny_study_continues_after_a_kill_and_reports_a_command_that_runs(tmp
 def test_a_trial_whose_learning_rate_is_about_0_is_pruned(tmp_path):
     # the scripts refuse a learning rate of 0 (a space holding it is refused before any run, BAD_INPUTS);
     # 1e-9 is the nearest: its actor stays the uniform random policy
+    # one seed a trial (a trial's value over several seeds is seeds_score's test): the pruned trial's part is the
+    # pruner's, which compares trials
     study_config = config(tmp_path, study="zero", space=["actor-learning-rate=cat:0.003,1e-9"], prune_at=[0.5],
-                          startup_trials=1, extra="--total-timesteps 9000", eval_episodes=1)
+                          startup_trials=1, extra="--total-timesteps 9000", eval_episodes=1, seeds=1)
     study = tune.open_study(study_config)
     study.enqueue_trial({"actor-learning-rate": 0.003})
     study.enqueue_trial({"actor-learning-rate": 1e-9})
