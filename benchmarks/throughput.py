@@ -351,7 +351,6 @@ def plot(rows: list[dict], path: str) -> None:
 
 
 def main(config: Config) -> list[dict]:
-    torch.set_num_threads(config.torch_threads)
     cases = QUICK_CASES if config.quick and config.cases == CASES else config.cases
     num_envs = [1, 2] if config.quick and config.num_envs == Config().num_envs else config.num_envs
     min_steps = 200 if config.quick else config.min_steps
@@ -359,6 +358,7 @@ def main(config: Config) -> list[dict]:
     floor_iterations = 50 if config.quick else config.floor_iterations
     pairs = check_cases("throughput.py", cases)
     make_folder("throughput.py", os.path.dirname(os.path.abspath(config.output)), "--output's folder")  # before hours of timing
+    torch.set_num_threads(config.torch_threads)  # once the flags are checked: a refusal changes nothing
 
     rows, floors = [], []
     runs_dir = tempfile.mkdtemp(prefix="throughput-runs-")

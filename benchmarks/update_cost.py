@@ -234,12 +234,12 @@ def measure(updates: dict, updates_per_run: int, repeats: int, rounds: int) -> d
 
 
 def main(config: Config) -> list[dict]:
-    torch.set_num_threads(1)
-    threadpool_limits(1, user_api="blas")  # numpy's BLAS on one thread, as the scripts run it
     cases = ["ddqn:cartpole", "ddqn:cartpole-fast", "ppo:lunarlander-fast"] if config.quick and config.cases == CASES \
         else config.cases
     checked = check_cases("update_cost.py", cases)
     make_folder("update_cost.py", os.path.dirname(os.path.abspath(config.output)), "--output's folder")
+    torch.set_num_threads(1)  # once the flags are checked: a refusal changes nothing
+    threadpool_limits(1, user_api="blas")  # numpy's BLAS on one thread, as the scripts run it
     old = numpy_scripts(config.numpy_commit) if config.numpy_commit and not config.quick else None
     rows = []
     for entry, (name, preset) in zip(cases, checked):

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 import tyro
 
 import common
@@ -111,10 +112,12 @@ def test_the_benchmarks_refuse_bad_folders_in_one_line(tmp_path, monkeypatch, ca
     monkeypatch.chdir(tmp_path)
     module = importlib.import_module(program.removesuffix(".py"))
     capsys.readouterr()
+    threads = torch.get_num_threads()
     with pytest.raises(SystemExit) as exit_info:
         module.main(tyro.cli(module.Config, args=argv))
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and err.count("\n") == 1 and err.startswith(f"{program}: error: ") and message in err, err
+    assert torch.get_num_threads() == threads  # refused before it set anything up
 
 
 def check_sweep_outputs(config, tmp_path):
