@@ -6,7 +6,8 @@ Makefile gives pytest.
     python benchmarks/suite_time.py --full     # ... and the whole suite (several minutes)
 
 Nothing else should run beside it: the figures are wall seconds on this machine. Writes
-<output>.json and <output>.md.
+<output>.json and <output>.md, with where the last suite's seconds go (by test file, the slowest
+tests), from pytest's --durations report.
 """
 
 from __future__ import annotations
@@ -58,11 +59,35 @@ def reference_seconds(iterations: int) -> float:
     return time.perf_counter() - start
 
 
+SLOWEST = 10  # tests listed by their seconds in the table
+
+
+def durations(stdout: str) -> dict[str, float]:
+    """Each test's seconds (its setup, call and teardown) from pytest's --durations=0 report; the
+    phases under 5 ms, which pytest leaves out, count as nothing."""
+    seconds: dict[str, float] = {}
+    for number, test in re.findall(r"^(\d+\.\d+)s (?:setup|call|teardown) +(\S+)$", stdout, re.MULTILINE):
+        seconds[test] = seconds.get(test, 0.0) + float(number)
+    return seconds
+
+
+def where_the_time_goes(seconds: dict[str, float]) -> dict:
+    """The tests' seconds summed over every worker, by test file, and the slowest tests."""
+    by_file: dict[str, float] = {}
+    for test, value in seconds.items():
+        by_file[test.split("::")[0]] = by_file.get(test.split("::")[0], 0.0) + value
+    ranked = sorted(by_file.items(), key=lambda item: -item[1])
+    slowest = sorted(seconds.items(), key=lambda item: -item[1])[:SLOWEST]
+    return {"test_seconds": round(sum(seconds.values()), 2), "by_file": {f: round(v, 2) for f, v in ranked},
+            "slowest": [[test, round(value, 2)] for test, value in slowest]}
+
+
 def time_pytest(flags: list[str]) -> dict:
-    """Run pytest with `flags` in a process of its own; its wall seconds and its counts."""
+    """Run pytest with `flags` in a process of its own; its wall seconds, its counts and where its
+    tests' seconds go."""
     started = time.perf_counter()
-    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *flags], cwd=ROOT,
-                            capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--durations=0", *flags],
+                            cwd=ROOT, capture_output=True, text=True)
     seconds = time.perf_counter() - started
     last = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else ""
     counts = {name: int(number) for number, name in re.findall(r"(\d+) (passed|failed|skipped|errors?)", last)}
@@ -70,7 +95,8 @@ def time_pytest(flags: list[str]) -> dict:
         failures = [line for line in result.stdout.splitlines() if line.startswith(("FAILED", "ERROR"))]
         sys.exit("\n".join([f"suite_time.py: pytest {' '.join(flags)} failed (exit {result.returncode}): {last}",
                              *failures]))
-    return {"seconds": round(seconds, 1), "passed": counts.get("passed", 0), "skipped": counts.get("skipped", 0)}
+    return {"seconds": round(seconds, 1), "passed": counts.get("passed", 0), "skipped": counts.get("skipped", 0),
+            **where_the_time_goes(durations(result.stdout))}
 
 
 def main(config: Config) -> None:
@@ -96,6 +122,19 @@ def main(config: Config) -> None:
     lines += ["", f"The machine's speed beside them: a pure-Python loop of {reference['iterations']:,} additions took "
               f"{reference['before_s']:.2f} s before the suites and {reference['after_s']:.2f} s after (it varies with "
               "the host's load; compare suites timed at like speeds)."]
+    name, row = list(rows.items())[-1]
+    lines += ["", f"Where the {name}'s seconds go: its tests' seconds (setup, call and teardown, from pytest's "
+              f"`--durations=0`) summed over the workers, {row['test_seconds']:.1f} s against {row['seconds']:.1f} s "
+              "of wall time; the rest is the workers' start-up and collection.", "",
+              "| test file | seconds | share |", "|-|-|-|"]
+    total = max(row["test_seconds"], 1e-9)
+    shown = {path: value for path, value in row["by_file"].items() if value >= 0.05 * total}
+    lines += [f"| {path} | {value:.1f} | {value / total:.0%} |" for path, value in shown.items()]
+    rest = [value for path, value in row["by_file"].items() if path not in shown]
+    if rest:
+        lines.append(f"| the other {len(rest)} files | {sum(rest):.1f} | {sum(rest) / total:.0%} |")
+    lines += ["", f"The slowest {len(row['slowest'])} tests:", "", "| test | seconds |", "|-|-|"]
+    lines += [f"| `{test}` | {value:.1f} |" for test, value in row["slowest"]]
     with open(config.output + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")
 

@@ -7,7 +7,9 @@ import pytest
 import suite_time
 
 
-HAND_BUILT = """import pytest
+HAND_BUILT = """import time
+
+import pytest
 
 
 def test_one():
@@ -15,12 +17,12 @@ def test_one():
 
 
 def test_two():
-    pass
+    time.sleep(0.02)
 
 
 @pytest.mark.slow
 def test_slow():
-    pass
+    time.sleep(0.05)
 
 
 @pytest.mark.skip(reason="a skip is counted apart")
@@ -53,6 +55,28 @@ def test_the_fast_subset_and_the_whole_suite_are_counted_and_written(tmp_path):
     assert "| whole suite | `make test` (`pytest -n auto --dist loadgroup`) | 3 |" in table
     assert (f"a pure-Python loop of 1,000 additions took {reference['before_s']:.2f} s before the suites and "
             f"{reference['after_s']:.2f} s after") in table
+    # where the seconds go: the sleeps at least, by file and by test, the slowest first
+    assert fast["slowest"][0][0].endswith("test_hand.py::test_two") and fast["slowest"][0][1] >= 0.02
+    assert [test.split("::")[-1] for test, _ in whole["slowest"][:2]] == ["test_slow", "test_two"]
+    ((path, seconds),) = whole["by_file"].items()
+    assert path.endswith("test_hand.py") and seconds >= 0.07 and whole["test_seconds"] == pytest.approx(seconds, abs=0.05)
+    assert f"| {path} | {seconds:.1f} | 100% |" in table and f"| `{whole['slowest'][0][0]}` |" in table
+
+
+def test_each_tests_phases_add_up_by_test_and_by_file():
+    report = """============================= slowest durations ==============================
+2.50s call     tests/test_a.py::test_x[1]
+0.50s setup    tests/test_a.py::test_x[1]
+1.25s call     tests/test_b.py::test_y
+0.01s teardown tests/test_a.py::test_z
+
+(3 durations < 0.005s hidden.  Use -vv to show these durations.)
+"""
+    seconds = suite_time.durations(report)
+    assert seconds == {"tests/test_a.py::test_x[1]": 3.0, "tests/test_b.py::test_y": 1.25, "tests/test_a.py::test_z": 0.01}
+    assert suite_time.where_the_time_goes(seconds) == {
+        "test_seconds": 4.26, "by_file": {"tests/test_a.py": 3.01, "tests/test_b.py": 1.25},
+        "slowest": [["tests/test_a.py::test_x[1]", 3.0], ["tests/test_b.py::test_y", 1.25], ["tests/test_a.py::test_z", 0.01]]}
 
 
 def test_the_flags_are_the_makefiles(tmp_path):
