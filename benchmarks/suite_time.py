@@ -111,6 +111,18 @@ def main(config: Config) -> None:
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     with open(config.output + ".json", "w") as f:
         json.dump({"machine": machine, "rows": rows, "reference": reference}, f, indent=2)
+    write_table(config, machine, rows, reference)
+
+
+def workers(flags: list[str]) -> int:
+    """How many pytest-xdist workers `flags` start (-n N, or -n auto: one a core); 1 without -n."""
+    if "-n" not in flags:
+        return 1
+    number = flags[flags.index("-n") + 1]
+    return os.cpu_count() if number == "auto" else int(number)
+
+
+def write_table(config: Config, machine: str, rows: dict, reference: dict) -> None:
     command = " ".join(["python benchmarks/suite_time.py", *(["--full"] if config.full else []),
                         *(["--paths", *config.paths] if config.paths else [])])
     lines = ["# The test suite's wall time", "", f"`{command}` on {machine}, nothing else running; each in a "
@@ -123,9 +135,11 @@ def main(config: Config) -> None:
               f"{reference['before_s']:.2f} s before the suites and {reference['after_s']:.2f} s after (it varies with "
               "the host's load; compare suites timed at like speeds)."]
     name, row = list(rows.items())[-1]
+    count = workers(make_flags(TARGETS[name]))
     lines += ["", f"Where the {name}'s seconds go: its tests' seconds (setup, call and teardown, from pytest's "
-              f"`--durations=0`) summed over the workers, {row['test_seconds']:.1f} s against {row['seconds']:.1f} s "
-              "of wall time; the rest is the workers' start-up and collection.", "",
+              f"`--durations=0`) summed over its {count} workers, {row['test_seconds']:.1f} s of the "
+              f"{count * row['seconds']:.1f} s they had ({count} x {row['seconds']:.1f} s of wall time); the rest is "
+              "their start-up, their collection and their waits.", "",
               "| test file | seconds | share |", "|-|-|-|"]
     total = max(row["test_seconds"], 1e-9)
     shown = {path: value for path, value in row["by_file"].items() if value >= 0.05 * total}

@@ -1,6 +1,7 @@
 """benchmarks/suite_time.py on one test file: the subsets it runs, their counts, its files."""
 
 import json
+import os
 
 import pytest
 
@@ -60,6 +61,7 @@ def test_the_fast_subset_and_the_whole_suite_are_counted_and_written(tmp_path):
     assert [test.split("::")[-1] for test, _ in whole["slowest"][:2]] == ["test_slow", "test_two"]
     ((path, seconds),) = whole["by_file"].items()
     assert path.endswith("test_hand.py") and seconds >= 0.07 and whole["test_seconds"] == pytest.approx(seconds, abs=0.05)
+    assert f"summed over its {os.cpu_count()} workers, {whole['test_seconds']:.1f} s of the " in table
     assert f"| {path} | {seconds:.1f} | 100% |" in table and f"| `{whole['slowest'][0][0]}` |" in table
 
 
@@ -86,3 +88,5 @@ def test_the_flags_are_the_makefiles(tmp_path):
     assert suite_time.make_flags("test-fast", str(makefile)) == ["-m", "not slow"]
     assert suite_time.make_flags("test") == ["-n", "auto", "--dist", "loadgroup"]
     assert suite_time.make_flags("test-fast") == ["-n", "auto", "-m", "not slow"]
+    assert [suite_time.workers(flags) for flags in (["-n", "3"], ["-m", "not slow"], ["-n", "auto"])] == [
+        3, 1, os.cpu_count()]
