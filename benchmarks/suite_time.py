@@ -75,7 +75,8 @@ def where_the_time_goes(seconds: dict[str, float]) -> dict:
     """The tests' seconds summed over every worker, by test file, and the slowest tests."""
     by_file: dict[str, float] = {}
     for test, value in seconds.items():
-        by_file[test.split("::")[0]] = by_file.get(test.split("::")[0], 0.0) + value
+        path = test.split("::")[0]
+        by_file[path] = by_file.get(path, 0.0) + value
     ranked = sorted(by_file.items(), key=lambda item: -item[1])
     slowest = sorted(seconds.items(), key=lambda item: -item[1])[:SLOWEST]
     return {"test_seconds": round(sum(seconds.values()), 2), "by_file": {f: round(v, 2) for f, v in ranked},

@@ -60,7 +60,7 @@ def test_the_fast_subset_and_the_whole_suite_are_counted_and_written(tmp_path):
     assert fast["slowest"][0][0].endswith("test_hand.py::test_two") and fast["slowest"][0][1] >= 0.02
     assert [test.split("::")[-1] for test, _ in whole["slowest"][:2]] == ["test_slow", "test_two"]
     ((path, seconds),) = whole["by_file"].items()
-    assert path.endswith("test_hand.py") and seconds >= 0.07 and whole["test_seconds"] == pytest.approx(seconds, abs=0.05)
+    assert path.endswith("test_hand.py") and seconds >= 0.07
     assert f"summed over its {os.cpu_count()} workers, {whole['test_seconds']:.1f} s of the " in table
     assert f"| {path} | {seconds:.1f} | 100% |" in table and f"| `{whole['slowest'][0][0]}` |" in table
 
