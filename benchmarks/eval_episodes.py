@@ -1,6 +1,7 @@
 """Where an evaluation's mean loses its points: each seed's final evaluation, episode by episode.
 
-    python benchmarks/eval_episodes.py --folders results/records/compiled-bipedalwalker/ppo_continuous/bipedalwalker-fast \\
+    cd benchmarks
+    ../.venv/bin/python eval_episodes.py --folders results/records/compiled-bipedalwalker/ppo_continuous/bipedalwalker-fast \\
         results/tuning/ppo-continuous-bipedalwalker-tuned/confirm/tune-bw-tuned-confirm-trial-2/ppo_continuous/bipedalwalker-fast \\
         --bar 200 --output results/eval_episodes/bipedalwalker
 
@@ -28,18 +29,15 @@ import tyro
 
 from common import RECORD_SUFFIX, fail, read_record
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-
-
 @dataclass
 class Config:
     folders: list[str] = field(default_factory=list)
-    """folders of records, each <sweep>/<script>/<preset>/ holding seed-<k>.npz (relative to benchmarks/ or absolute)"""
+    """folders of records, each <sweep>/<script>/<preset>/ holding seed-<k>.npz"""
     bar: float = 200.0
     """an episode below this return counts as failed (BipedalWalker: a fall's -100 leaves it far below)"""
     episodes: int = 100
     """the run of episodes that must all end at or above the bar (5 seeds x 20 evaluation episodes)"""
-    output: str = os.path.join(HERE, "results", "eval_episodes", "episodes")
+    output: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "eval_episodes", "episodes")
     """where <output>.md and <output>.json go"""
 
 
@@ -54,14 +52,10 @@ def seed_row(seed: int, returns: np.ndarray, bar: float) -> dict:
 
 def read_folder(folder: str, bar: float) -> list[dict]:
     """The rows of one folder's evaluated records, in seed order."""
-    rows = []
-    paths = glob.glob(os.path.join(glob.escape(folder), "seed-*" + RECORD_SUFFIX))
-    for path in sorted(paths, key=lambda p: int(os.path.basename(p)[len("seed-"):-len(RECORD_SUFFIX)])):
-        returns = read_record(path).summary.get("eval_returns")
-        if returns:
-            rows.append(seed_row(int(os.path.basename(path)[len("seed-"):-len(RECORD_SUFFIX)]),
-                                 np.asarray(returns, dtype=np.float64), bar))
-    return rows
+    seeds = {int(os.path.basename(path)[len("seed-"):-len(RECORD_SUFFIX)]): path
+             for path in glob.glob(os.path.join(glob.escape(folder), "seed-*" + RECORD_SUFFIX))}
+    evaluations = {seed: read_record(seeds[seed]).summary.get("eval_returns") for seed in sorted(seeds)}
+    return [seed_row(seed, np.asarray(returns, dtype=np.float64), bar) for seed, returns in evaluations.items() if returns]
 
 
 def pooled(rows: list[dict], episodes: int) -> dict:
@@ -83,7 +77,7 @@ def label(folder: str) -> str:
     return f"{parts[-3]} {parts[-1]}" if len(parts) >= 3 else folder
 
 
-def table(groups: dict[str, list[dict]], config: Config) -> str:
+def table(groups: dict[str, list[dict]], every: dict, config: Config) -> str:
     lines = ["# Final evaluations, episode by episode", "",
              f"Episodes below {config.bar:g} count as failed; 'kept' are those at or above it.", "",
              "| records | seed | episodes | below | mean | kept mean | kept lowest |", "|-|-|-|-|-|-|-|"]
@@ -91,7 +85,6 @@ def table(groups: dict[str, list[dict]], config: Config) -> str:
         for row in rows:
             lines.append(f"| {name} | {row['seed']} | {row['episodes']} | {row['below']} | {number(row['mean'])} | "
                          f"{number(row['kept_mean'])} | {number(row['kept_lowest'])} |")
-    every = pooled([row for rows in groups.values() for row in rows], config.episodes)
     lines += ["", f"Over {every['seeds']} seeds: {every['below']} of {every['episodes']} episodes below "
                   f"{config.bar:g} ({every['share']:.1%}); {every['seeds_without']} of {every['seeds']} seeds "
                   f"with none. At that share, {config.episodes} episodes all end at or above it with a chance "
@@ -106,18 +99,18 @@ def main(config: Config) -> int:
         fail("eval_episodes.py", f"--episodes must be at least 1, got {config.episodes}")
     groups = {}
     for folder in config.folders:
-        path = folder if os.path.isabs(folder) else os.path.join(HERE, folder)
-        rows = read_folder(path, config.bar)
+        rows = read_folder(folder, config.bar)
         if not rows:
             fail("eval_episodes.py", f"{folder} holds no evaluated records (seed-<k>{RECORD_SUFFIX})")
         groups[label(folder)] = rows
-    text = table(groups, config)
+    every = pooled([row for rows in groups.values() for row in rows], config.episodes)
+    text = table(groups, every, config)
     os.makedirs(os.path.dirname(os.path.abspath(config.output)), exist_ok=True)
     with open(config.output + ".md", "w") as f:
         f.write(text)
     with open(config.output + ".json", "w") as f:
         json.dump({"bar": config.bar, "episodes": config.episodes, "folders": groups,
-                   "pooled": pooled([row for rows in groups.values() for row in rows], config.episodes)}, f, indent=1)
+                   "pooled": every}, f, indent=1)
     print(text)
     return 0
 
